@@ -1,0 +1,238 @@
+"""Reference images path-traced by Mitsuba 3 with its ``hair`` BSDF (Chiang et al. 2016).
+
+The scene is the afhfit scene exactly (CONTRACT.md): Mitsuba's ``perspective`` sensor with
+``to_world = look_at(origin, target, up)`` and ``fov_axis = "x"``, one ``directional`` emitter per
+image, the groom as a ``linearcurve`` shape. Mitsuba is imported inside the functions: it is an
+optional dependency.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+# Mitsuba hair BSDF parameters (pigment concentrations, roughness) of the two reference sets.
+# Eumelanin ~0.3 reads blond, ~1.3 brown (d'Eon et al. 2011 coefficients, MODEL-NOTES.md).
+BLOND_HAIR = {
+    "type": "hair",
+    "eumelanin": 0.3,
+    "pheomelanin": 0.05,
+    "longitudinal_roughness": 0.25,
+    "azimuthal_roughness": 0.3,
+    "scale_tilt": 2.0,
+    "int_ior": 1.55,
+}
+BROWN_HAIR = {**BLOND_HAIR, "eumelanin": 1.3, "pheomelanin": 0.2}
+
+# Tried in this order; llvm needs libLLVM >= 16 (.ci/install-mitsuba-llvm), scalar needs nothing.
+VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
+
+# Where linearcurve files are cached, one per groom (named by a hash of its arrays).
+CURVE_CACHE = Path(tempfile.gettempdir()) / "afhfit-mitsuba-curves"
+
+
+def find_libllvm() -> str | None:
+    """The newest libLLVM >= 16 in the usual system places, or None."""
+    patterns = [
+        "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
+        "/usr/lib/aarch64-linux-gnu/libLLVM*.so*",
+        "/usr/lib/llvm-*/lib/libLLVM*.so*",
+        "/usr/lib64/libLLVM*.so*",
+        "/opt/homebrew/opt/llvm/lib/libLLVM.dylib",
+        "/usr/local/opt/llvm/lib/libLLVM.dylib",
+    ]
+    found = []
+    for pattern in patterns:
+        for path in glob.glob(pattern):
+            match = re.search(r"(?:LLVM-|LLVM\.so\.|llvm-)(\d+)", path)
+            version = int(match.group(1)) if match else 16  # unversioned (Homebrew): assume new
+            if version >= 16:
+                found.append((version, path))
+    return max(found)[1] if found else None
+
+
+def select_variant(preferred: str | None = None) -> str:
+    """Set and return a Mitsuba variant: ``preferred``, else llvm_ad_rgb if it runs, else scalar_rgb.
+
+    ``AFHFIT_MITSUBA_VARIANT`` in the environment overrides the automatic choice.
+    """
+    if "DRJIT_LIBLLVM_PATH" not in os.environ:
+        # Dr.Jit reads this once, when its LLVM backend first starts; point it at a new enough LLVM.
+        libllvm = find_libllvm()
+        if libllvm is not None:
+            os.environ["DRJIT_LIBLLVM_PATH"] = libllvm
+    try:
+        import drjit as dr
+        import mitsuba as mi
+    except ImportError:
+        raise InputError("Mitsuba 3 is not installed: pip install 'afhfit[reference]'") from None
+
+    preferred = preferred or os.environ.get("AFHFIT_MITSUBA_VARIANT")
+    candidates = (preferred,) if preferred else VARIANTS
+    for variant in candidates:
+        if variant not in mi.variants():
+            continue
+        if variant.startswith("llvm_") and not dr.has_backend(dr.JitBackend.LLVM):
+            continue
+        mi.set_variant(variant)
+        return variant
+    raise InputError(f"Mitsuba variant(s) {', '.join(candidates)} not available (have: {', '.join(mi.variants())})")
+
+
+def groom_digest(groom) -> str:
+    """A short hash of the groom's arrays: the same groom always maps to the same curve file."""
+    h = hashlib.sha1()
+    for array in (groom.points, groom.diameters, groom.offsets):
+        a = np.ascontiguousarray(array)
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def curve_file(groom, directory: Path | None = None) -> Path:
+    """The groom as a Mitsuba ``linearcurve`` text file, written once per groom and then reused."""
+    from ..groom.mitsuba import write_mitsuba_curves
+
+    directory = Path(directory) if directory is not None else CURVE_CACHE
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"groom-{groom_digest(groom)}.txt"
+    if not path.exists():
+        write_mitsuba_curves(groom, path)  # atomic: a concurrent reader never sees half a file
+    return path
+
+
+def rgb_spectrum(value) -> dict:
+    return {"type": "rgb", "value": [float(v) for v in value]}
+
+
+def mitsuba_scene_dict(
+    scene,
+    groom,
+    light,
+    *,
+    bsdf: dict,
+    spp: int,
+    max_depth: int,
+    seed: int,
+    width: int | None = None,
+    height: int | None = None,
+    curves: Path | str | None = None,
+) -> dict:
+    """A Mitsuba 3 scene dictionary for ``scene``'s camera, ``groom`` and one directional ``light``.
+
+    ``bsdf`` is a Mitsuba BSDF dictionary (``type`` defaults to ``"hair"``); ``width``/``height``
+    override the camera's resolution (the field of view stays horizontal). ``curves`` is an
+    existing linearcurve file for ``groom``; by default one is written to a cache. A variant is
+    selected (:func:`select_variant`) if none is set yet.
+    """
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        select_variant()
+    camera = scene.camera
+    width = int(width or camera.width)
+    height = int(height or camera.height)
+    if spp < 1 or max_depth < 1:
+        raise InputError(f"spp and max_depth must be >= 1, got spp={spp}, max_depth={max_depth}")
+    to_world = mi.ScalarTransform4f().look_at(
+        origin=[float(v) for v in camera.origin],
+        target=[float(v) for v in camera.target],
+        up=[float(v) for v in camera.up],
+    )
+    return {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": int(max_depth), "hide_emitters": True},
+        "sensor": {
+            "type": "perspective",
+            "to_world": to_world,
+            "fov": float(camera.fov),
+            "fov_axis": "x",
+            "sampler": {"type": "independent", "sample_count": int(spp), "seed": int(seed)},
+            "film": {
+                "type": "hdrfilm",
+                "width": width,
+                "height": height,
+                "rfilter": {"type": "box"},
+                "pixel_format": "rgba",
+                "component_format": "float32",
+            },
+        },
+        "light": {
+            "type": "directional",
+            "direction": [float(v) for v in light.direction],
+            "irradiance": rgb_spectrum(light.irradiance),
+        },
+        "hair": {
+            "type": "linearcurve",
+            "filename": str(curves if curves is not None else curve_file(groom)),
+            "bsdf": {"type": "hair", **bsdf},
+        },
+    }
+
+
+def pass_seeds(seed: int, passes: int) -> list[int]:
+    """Independent 32-bit sampler seeds for each pass of one render with base ``seed``."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(passes, dtype=np.uint32)]
+
+
+def render_reference(
+    scene,
+    groom,
+    light,
+    *,
+    bsdf: dict,
+    spp: int,
+    max_depth: int,
+    seed: int = 0,
+    width: int | None = None,
+    height: int | None = None,
+    spp_per_pass: int = 64,
+    variant: str | None = None,
+    curves: Path | str | None = None,
+) -> np.ndarray:
+    """Path-trace one light: linear RGBA float32 (H, W, 4), A = hair coverage (fraction of samples).
+
+    The samples are taken in passes of at most ``spp_per_pass`` (each with its own seed) and
+    averaged, which keeps the memory of a wavefront (llvm) render bounded.
+    """
+    import mitsuba as mi
+
+    if variant is not None or mi.variant() is None:
+        select_variant(variant)
+    passes = -(-spp // spp_per_pass)
+    counts = [spp // passes + (1 if k < spp % passes else 0) for k in range(passes)]
+    mi_scene = mi.load_dict(
+        mitsuba_scene_dict(
+            scene, groom, light, bsdf=bsdf, spp=spp, max_depth=max_depth, seed=seed,
+            width=width, height=height, curves=curves,
+        )
+    )
+    total = None
+    for count, pass_seed in zip(counts, pass_seeds(seed, passes)):
+        image = np.array(mi.render(mi_scene, spp=count, seed=pass_seed), dtype=np.float64)
+        total = image * count if total is None else total + image * count
+    image = (total / spp).astype(np.float32)
+    if image.shape[-1] != 4:
+        raise RuntimeError(f"Mitsuba returned {image.shape[-1]} channels, expected RGBA")
+    return image
+
+
+def relative_rmse(a: np.ndarray, b: np.ndarray, alpha_threshold: float = 0.5) -> float:
+    """RMSE between two RGBA renders over their RGB, divided by the mean of their RGB.
+
+    Only pixels where both alphas exceed ``alpha_threshold`` count (the hair). Between two
+    independent renders of the same light, this is sqrt(2) times each render's own noise.
+    """
+    mask = (a[..., 3] > alpha_threshold) & (b[..., 3] > alpha_threshold)
+    if not mask.any():
+        raise ValueError("no pixel has alpha above the threshold in both images")
+    x, y = a[mask, :3].astype(np.float64), b[mask, :3].astype(np.float64)
+    return float(np.sqrt(np.mean((x - y) ** 2)) / np.mean(0.5 * (x + y)))

@@ -1,0 +1,391 @@
+"""The artist-friendly hair shader of Sadeghi et al. 2010 ("afc").
+
+Single scattering (section 5.1) is the pseudo scattering function f'_s built from unit-height
+lobes whose colour, intensity, shift and width are the artist-friendly controls (AFCs); multiple
+scattering (5.2) is Dual Scattering driven by the normalised f'_s (eq. 13), with the forward- and
+back-scattering adjusts of 5.2.2 and the single/multiple link of 5.3.
+
+Normalisation (eq. 13) and colour. f'_s is divided, per light inclination, by the energy of the
+same function with every colour set to white. The colours then act as albedos (they lie in
+[0, 1]): the normalised function keeps the hair's colour, conserves energy in every channel, and
+is independent of the intensities, so intensities of 100 cannot make the multiple scattering blow
+up nor intensities near 0 make it vanish (paper Fig. 4). Normalising each channel to one instead
+would bleach the multiple scattering white.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from . import dual_scattering as ds
+from .base import AbstractShader, ShadingGeometry
+from ..errors import InputError
+from .controls import Control, fields_from_values, reject_unknown, values_from_fields
+from .lobes import (
+    inverse_cos2,
+    integrate_around_lobe,
+    unit_height_gaussian,
+    unit_height_gaussian_mass,
+)
+
+LOBES = ("r", "tt", "trt")  # the order of the lobe axis in every per-lobe array
+SQRT2 = math.sqrt(2.0)
+
+
+class LobeControls(eqx.Module):
+    """The single-scattering AFCs of section 5.1.3 (angles in radians, colours linear RGB)."""
+
+    r_color: jnp.ndarray
+    r_intensity: jnp.ndarray
+    r_shift: jnp.ndarray
+    r_width: jnp.ndarray
+    tt_color: jnp.ndarray
+    tt_intensity: jnp.ndarray
+    tt_shift: jnp.ndarray
+    tt_width: jnp.ndarray
+    tt_azimuthal_width: jnp.ndarray
+    trt_color: jnp.ndarray
+    trt_intensity: jnp.ndarray
+    trt_shift: jnp.ndarray
+    trt_width: jnp.ndarray
+    glint_intensity: jnp.ndarray
+    glint_width: jnp.ndarray
+    glint_angle_range: jnp.ndarray
+
+    # Defaults follow Marschner et al.'s relations (alpha_TT = -alpha_R/2, alpha_TRT = -3 alpha_R/2,
+    # beta_TT = beta_R/2, beta_TRT = 2 beta_R) with a blond colour; glint angles from the paper.
+    CONTROLS: ClassVar[dict[str, Control]] = {
+        "r_color": Control((1.0, 1.0, 1.0), 0.0, 1.0, "rgb", "colour of the primary highlight"),
+        "r_intensity": Control(0.25, 0.0, 1000.0, "", "peak of the primary highlight"),
+        "r_shift": Control(-5.0, -45.0, 45.0, "deg", "longitudinal shift alpha_R"),
+        "r_width": Control(5.0, 0.1, 90.0, "deg", "longitudinal width beta_R"),
+        "tt_color": Control((0.95, 0.75, 0.45), 0.0, 1.0, "rgb", "colour of the transmission"),
+        "tt_intensity": Control(0.6, 0.0, 1000.0, "", "peak of the transmission"),
+        "tt_shift": Control(2.5, -45.0, 45.0, "deg", "longitudinal shift alpha_TT"),
+        "tt_width": Control(2.5, 0.1, 90.0, "deg", "longitudinal width beta_TT"),
+        "tt_azimuthal_width": Control(15.0, 0.1, 180.0, "deg", "azimuthal width gamma_TT"),
+        "trt_color": Control((0.9, 0.65, 0.35), 0.0, 1.0, "rgb", "colour of the secondary highlight"),
+        "trt_intensity": Control(0.3, 0.0, 1000.0, "", "peak of the secondary highlight"),
+        "trt_shift": Control(7.5, -45.0, 45.0, "deg", "longitudinal shift alpha_TRT"),
+        "trt_width": Control(10.0, 0.1, 90.0, "deg", "longitudinal width beta_TRT"),
+        "glint_intensity": Control(0.5, 0.0, 1000.0, "", "glint peak relative to the TRT peak, I_g"),
+        "glint_width": Control(3.0, 0.1, 90.0, "deg", "azimuthal width of the glints gamma_g"),
+        "glint_angle_range": Control((30.0, 45.0), 0.0, 90.0, "deg", "range of the per-strand G_angle"),
+    }
+
+
+class AFCParams(eqx.Module):
+    """All controls of the artist-friendly shader.
+
+    ``multiple`` is None while single and multiple scattering are linked (the default, 5.3);
+    otherwise it is the second set of single-scattering controls that feeds the multiple
+    scattering in place of ``single``.
+    """
+
+    single: LobeControls
+    forward_color: jnp.ndarray
+    forward_intensity: jnp.ndarray
+    back_color: jnp.ndarray
+    back_intensity: jnp.ndarray
+    back_shift: jnp.ndarray
+    back_width: jnp.ndarray
+    multiple: LobeControls | None = None
+
+    CONTROLS: ClassVar[dict[str, Control]] = {
+        "forward_color": Control((1.0, 1.0, 1.0), 0.0, 1.0, "rgb", "colour adjust of F.S."),
+        "forward_intensity": Control(1.0, 0.0, 1000.0, "", "intensity adjust of F.S."),
+        "back_color": Control((1.0, 1.0, 1.0), 0.0, 1.0, "rgb", "colour adjust of B.S."),
+        "back_intensity": Control(1.0, 0.0, 1000.0, "", "intensity adjust of B.S."),
+        "back_shift": Control(0.0, -45.0, 45.0, "deg", "added to the B.S. longitudinal shift"),
+        "back_width": Control(0.0, 0.0, 90.0, "deg", "added in quadrature to the B.S. width"),
+    }
+
+    @property
+    def multiple_scattering_lobes(self) -> LobeControls:
+        return self.single if self.multiple is None else self.multiple
+
+
+# ---------------------------------------------------------------- single scattering (5.1.4)
+
+
+def longitudinal(theta_h, shift, width):
+    """M'_X = g'(beta_X^2, theta_h - alpha_X), unit height (eq. 5)."""
+    return unit_height_gaussian(theta_h - shift, width)
+
+
+def azimuthal_r(phi):
+    """N'_R = cos(phi / 2) (eq. 6), phi in [-pi, pi]."""
+    return jnp.cos(0.5 * phi)
+
+
+def azimuthal_tt(phi, azimuthal_width):
+    """N'_TT = g'(gamma_TT^2, pi - phi) (eq. 7), a unit-height lobe straight through the fibre."""
+    return unit_height_gaussian(math.pi - jnp.abs(phi), azimuthal_width)
+
+
+def azimuthal_trt_minus_glints(phi):
+    """N'_TRT-G = cos(phi / 2) (eq. 8)."""
+    return jnp.cos(0.5 * phi)
+
+
+def azimuthal_glints(phi, glint_angle, glint_intensity, glint_width):
+    """N'_G = I_g g'(gamma_g^2, G_angle - phi) (eq. 9): two peaks at phi = +-G_angle."""
+    return glint_intensity * unit_height_gaussian(glint_angle - jnp.abs(phi), glint_width)
+
+
+def glint_angle(glint_angle_range, strand_random):
+    """G_angle of a strand: uniform in glint_angle_range, drawn from the strand's fixed random number."""
+    return glint_angle_range[0] + strand_random * (glint_angle_range[1] - glint_angle_range[0])
+
+
+def component(color, intensity, longitudinal_term, azimuthal_term):
+    """f'_X = C_X I_X M'_X N'_X (eq. 11), RGB in the last axis."""
+    return color * (intensity * longitudinal_term * azimuthal_term)[..., None]
+
+
+def half_angles(theta_i, theta_r):
+    """theta_h = (theta_i + theta_r) / 2, theta_d = (theta_r - theta_i) / 2."""
+    return 0.5 * (theta_i + theta_r), 0.5 * (theta_r - theta_i)
+
+
+def single_scattering_components(c: LobeControls, geom: ShadingGeometry, lobes=frozenset(LOBES + ("glints",))):
+    """{X: f'_X} for the lobes asked for (eq. 11; 10 for TRT with glints), without the 1/cos^2."""
+    theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
+    phi = geom.phi
+    out = {}
+    if "r" in lobes:
+        out["r"] = component(c.r_color, c.r_intensity, longitudinal(theta_h, c.r_shift, c.r_width), azimuthal_r(phi))
+    if "tt" in lobes:
+        n_tt = azimuthal_tt(phi, c.tt_azimuthal_width)
+        out["tt"] = component(c.tt_color, c.tt_intensity, longitudinal(theta_h, c.tt_shift, c.tt_width), n_tt)
+    if "trt" in lobes:
+        n_trt = azimuthal_trt_minus_glints(phi)
+        if "glints" in lobes:  # eq. 10
+            g_angle = glint_angle(c.glint_angle_range, geom.strand_random)
+            n_trt = n_trt + azimuthal_glints(phi, g_angle, c.glint_intensity, c.glint_width)
+        out["trt"] = component(c.trt_color, c.trt_intensity, longitudinal(theta_h, c.trt_shift, c.trt_width), n_trt)
+    return out
+
+
+def pseudo_scattering(c: LobeControls, geom: ShadingGeometry, lobes=frozenset(LOBES + ("glints",))):
+    """f'_s = sum_X f'_X / cos^2(theta_d) (eq. 12), the cosine floored (lobes.COS2_THETA_D_FLOOR)."""
+    _, theta_d = half_angles(geom.theta_i, geom.theta_r)
+    parts = single_scattering_components(c, geom, lobes)
+    total = sum(parts.values()) if parts else jnp.zeros(jnp.shape(theta_d) + (3,))
+    return total * inverse_cos2(theta_d)[..., None]
+
+
+# ---------------------------------------------------------------- normalisation (eq. 13)
+
+
+def _lobe_shifts_and_widths(c: LobeControls):
+    shift = jnp.stack([c.r_shift, c.tt_shift, c.trt_shift])
+    width = jnp.stack([c.r_width, c.tt_width, c.trt_width])
+    color = jnp.stack([c.r_color, c.tt_color, c.trt_color])
+    intensity = jnp.stack([c.r_intensity, c.tt_intensity, c.trt_intensity])
+    return shift, width, color, intensity
+
+
+def longitudinal_energy(theta_i, shift, width):
+    """int M'_X(theta_h) cos(theta_r) / cos^2(theta_d) dtheta_r over theta_r in [-pi/2, pi/2].
+
+    In theta_h (theta_r = 2 theta_h - theta_i, dtheta_r = 2 dtheta_h), by Gauss-Legendre on a
+    window around the lobe: exact to float precision for any width.
+    """
+    theta_i = jnp.asarray(theta_i)[..., None]  # broadcast against the quadrature nodes
+
+    def integrand(theta_h):
+        theta_r = 2.0 * theta_h - theta_i
+        return 2.0 * longitudinal(theta_h, shift[..., None], width[..., None]) * jnp.cos(theta_r) * inverse_cos2(theta_h - theta_i)
+
+    lower = 0.5 * (theta_i[..., 0] - math.pi / 2)
+    upper = 0.5 * (theta_i[..., 0] + math.pi / 2)
+    return integrate_around_lobe(integrand, shift, width, lower, upper)
+
+
+def azimuthal_masses(c: LobeControls, lobes) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(front, back) integrals of N'_X over |phi| > pi/2 and |phi| < pi/2, per lobe (closed form).
+
+    The glints sit at the middle of glint_angle_range: the normalisation is per scene, not per strand.
+    """
+    cos_back = 2.0 * SQRT2  # int cos(phi/2) over |phi| < pi/2
+    cos_front = 4.0 - 2.0 * SQRT2
+    half_pi, pi = math.pi / 2, math.pi
+    zero = jnp.zeros(())
+    front_r, back_r = (cos_front, cos_back) if "r" in lobes else (zero, zero)
+    if "tt" in lobes:  # in the distance x = pi - |phi| from the lobe's centre
+        front_tt = 2.0 * unit_height_gaussian_mass(0.0, half_pi, c.tt_azimuthal_width)
+        back_tt = 2.0 * unit_height_gaussian_mass(half_pi, pi, c.tt_azimuthal_width)
+    else:
+        front_tt = back_tt = zero
+    if "trt" in lobes:
+        front_trt, back_trt = jnp.asarray(cos_front), jnp.asarray(cos_back)
+        if "glints" in lobes:  # in u = G_angle - |phi|
+            g = glint_angle(c.glint_angle_range, 0.5)
+            front_trt = front_trt + 2.0 * c.glint_intensity * unit_height_gaussian_mass(g - pi, g - half_pi, c.glint_width)
+            back_trt = back_trt + 2.0 * c.glint_intensity * unit_height_gaussian_mass(g - half_pi, g, c.glint_width)
+    else:
+        front_trt = back_trt = zero
+    front = jnp.stack([jnp.asarray(front_r), front_tt, front_trt])
+    back = jnp.stack([jnp.asarray(back_r), back_tt, back_trt])
+    return front, back
+
+
+class NormalisedLobes(eqx.Module):
+    """f'_s^norm on the theta_i grid: Dual Scattering's inputs plus the normaliser itself."""
+
+    energies: ds.LobeEnergies
+    inverse_energy: jnp.ndarray  # (T,) 1 / energy of f'_s with white colours; 0 if it has none
+
+
+def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
+    """Normalise f'_s per light inclination by the energy of its white version (eq. 13; see the
+    module docstring for why white)."""
+    shift, width, color, intensity = _lobe_shifts_and_widths(c)
+    front_mass, back_mass = azimuthal_masses(c, lobes)
+    present = jnp.asarray([x in lobes for x in LOBES], dtype=jnp.float32)
+    energy_theta = longitudinal_energy(ds.TABLE_THETA_I[:, None], shift, width)  # (T, X)
+    white_front = energy_theta * (present * intensity * front_mass)
+    white_back = energy_theta * (present * intensity * back_mass)
+    total = jnp.sum(white_front + white_back, axis=1)  # (T,)
+    inverse = jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
+    w_front = (white_front * inverse[:, None])[..., None]  # (T, X, 1)
+    w_back = (white_back * inverse[:, None])[..., None]
+    energies = ds.LobeEnergies(
+        front=w_front * color,
+        back=w_back * color,
+        absorbed=jnp.sum((w_front + w_back) * (1.0 - color), axis=1),
+        shift=shift,
+        variance=width**2,
+    )
+    return NormalisedLobes(energies, inverse)
+
+
+def forward_scattering(c: LobeControls, lobes, theta_h, theta_d, variance_f):
+    """f_s^scatter = sum_X M^G_X N^G_X / cos^2(theta_d), before normalisation and adjusts.
+
+    M^G_X is M'_X convolved with the forward spread g(sigma_f^2): a unit-height lobe of variance
+    beta_X^2 + sigma_f^2 scaled by beta_X / sqrt(beta_X^2 + sigma_f^2), so that spreading keeps
+    the lobe's energy (the paper's pseudo code writes g' alone, which would brighten with n).
+    N^G_X = (2/pi) int_{pi/2}^{pi} N'_X dphi, the average over the front half.
+    """
+    shift, width, color, intensity = _lobe_shifts_and_widths(c)
+    front_mass, _ = azimuthal_masses(c, lobes)
+    total = 0.0
+    for k, name in enumerate(LOBES):
+        if name not in lobes:
+            continue
+        spread2 = width[k] ** 2 + variance_f  # (..., 3)
+        m_g = unit_height_gaussian(theta_h[..., None] - shift[k], jnp.sqrt(spread2)) * (width[k] / jnp.sqrt(spread2))
+        n_g = front_mass[k] / math.pi
+        total = total + color[k] * intensity[k] * n_g * m_g
+    return total * inverse_cos2(theta_d)[..., None]
+
+
+# ---------------------------------------------------------------- the shader
+
+
+def _present_lobes(c: LobeControls, free: frozenset[str]) -> frozenset[str]:
+    """The lobes whose intensity is not fixed at zero."""
+
+    def on(name):
+        return f"{name}_intensity" in free or float(getattr(c, f"{name}_intensity")) != 0.0
+
+    lobes = {x for x in LOBES if on(x)}
+    if "trt" in lobes and on("glint"):
+        lobes.add("glints")
+    return frozenset(lobes)
+
+
+class AFCShader(AbstractShader):
+    """The artist-friendly shader; the fields say which components are computed at all.
+
+    ``single``: lobes of the single scattering; ``multiple``: lobes feeding the multiple
+    scattering (empty: no multiple scattering). Both are static, so a component switched off is
+    absent from the traced graph.
+    """
+
+    single: frozenset[str] = eqx.field(static=True, default=frozenset(LOBES + ("glints",)))
+    multiple: frozenset[str] = eqx.field(static=True, default=frozenset(LOBES + ("glints",)))
+    name: ClassVar[str] = "afc"
+
+    @classmethod
+    def for_params(cls, params: AFCParams, free: frozenset[str] = frozenset()) -> "AFCShader":
+        """Leave out every component whose intensity is zero and not being fitted (``free``)."""
+        single = _present_lobes(params.single, free)
+        ms_on = any(
+            name in free or float(getattr(params, name)) != 0.0 for name in ("forward_intensity", "back_intensity")
+        )
+        multiple = _present_lobes(params.multiple_scattering_lobes, free if params.multiple is None else frozenset())
+        return cls(single=single, multiple=multiple if ms_on else frozenset())
+
+    def single_scattering(self, params: AFCParams, geom: ShadingGeometry):
+        return pseudo_scattering(params.single, geom, self.single)
+
+    def multiple_scattering_table(self, params: AFCParams):
+        """Dual Scattering's tables for f'_s^norm: once per evaluation, not per point."""
+        normalised = normalised_lobes(params.multiple_scattering_lobes, self.multiple)
+        return ds.dual_scattering_table(normalised.energies), normalised.inverse_energy
+
+    def radiance(self, params: AFCParams, geom: ShadingGeometry):
+        f_direct = self.single_scattering(params, geom)
+        if not self.multiple:
+            return ds.combine_single(f_direct, geom.hair_count, geom.theta_i)
+        table, inverse_energy = self.multiple_scattering_table(params)
+        at = ds.lookup(table, geom.theta_i)
+        inverse_energy = ds.lookup(inverse_energy, geom.theta_i)
+        path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
+        theta_h, theta_d = half_angles(geom.theta_i, geom.theta_r)
+
+        back_adjust = params.back_color * params.back_intensity
+        back_centre = at.delta_b + params.back_shift
+        back_variance = at.sigma_b2 + params.back_width**2
+        f_back_direct = back_adjust * ds.backscattering(theta_h, theta_d, at.A_b, back_centre, back_variance)
+        f_back_scatter = back_adjust * ds.backscattering(
+            theta_h, theta_d, at.A_b, back_centre, back_variance + path.variance
+        )
+        f_scatter = forward_scattering(params.multiple_scattering_lobes, self.multiple, theta_h, theta_d, path.variance)
+        f_scatter = (params.forward_color * params.forward_intensity) * f_scatter * inverse_energy[..., None]
+        return ds.combine(path, f_direct, f_back_direct, f_scatter, f_back_scatter, geom.theta_i)
+
+
+# ---------------------------------------------------------------- preset values
+
+
+def params_from_values(values: dict, where: str) -> AFCParams:
+    """AFCParams from a preset's ``params`` table (CONTRACT.md, "Preset file")."""
+    known = set(LobeControls.CONTROLS) | set(AFCParams.CONTROLS) | {"multiple_scattering"}
+    reject_unknown(values, known, where)
+    single = LobeControls(**fields_from_values(LobeControls.CONTROLS, values, where))
+    _check_glint_range(values, where)
+    link = values.get("multiple_scattering", "linked")
+    if link == "linked":
+        multiple = None
+    elif isinstance(link, dict):
+        where_ms = f"{where}: 'multiple_scattering'"
+        reject_unknown(link, LobeControls.CONTROLS, where_ms)
+        _check_glint_range(link, where_ms)
+        multiple = LobeControls(**fields_from_values(LobeControls.CONTROLS, link, where_ms, base=single))
+    else:
+        raise InputError(f"{where}: 'multiple_scattering' must be \"linked\" or a table, got {link!r}")
+    adjusts = fields_from_values(AFCParams.CONTROLS, values, where)
+    return AFCParams(single=single, multiple=multiple, **adjusts)
+
+
+def values_from_params(params: AFCParams) -> dict:
+    values = values_from_fields(LobeControls.CONTROLS, params.single)
+    values.update(values_from_fields(AFCParams.CONTROLS, params))
+    values["multiple_scattering"] = (
+        "linked" if params.multiple is None else values_from_fields(LobeControls.CONTROLS, params.multiple)
+    )
+    return values
+
+
+def _check_glint_range(values: dict, where: str):
+    low_high = values.get("glint_angle_range")
+    if low_high is not None and len(low_high) == 2 and low_high[0] > low_high[1]:
+        raise InputError(f"{where}: 'glint_angle_range' must be [min, max], got {low_high!r}")

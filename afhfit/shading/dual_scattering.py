@@ -1,0 +1,159 @@
+"""The Dual Scattering approximation of multiple scattering in hair (Zinke et al. 2008).
+
+Shared by the artist-friendly shader (driven by its normalised pseudo scattering function, paper
+eq. 13) and the research shader (driven by Marschner's physically based one). A shader supplies,
+on a grid of light inclinations theta_i, the energy each of its lobes scatters into the front
+(|phi| > pi/2) and back (|phi| < pi/2) half of the directions, per colour channel, with the
+lobes' longitudinal shifts and variances; this module turns them into the tables of the model
+and combines them with the per-point hair counts.
+
+Energy here is that of a fibre scattering function S: for light from inclination theta_i, the
+fraction scattered into directions D is  int_D S(theta_i, theta_r, phi) cos(theta_r) dtheta_r dphi,
+so a lossless fibre scatters a_f + a_b = 1 (the white furnace).
+
+Choices where published formulas disagree (see MODEL-NOTES.md):
+- tables are indexed by theta_i (Sadeghi and Tamstorf 2010);
+- the average widths are energy-weighted averages of the lobes' *variances* (moment matching);
+- T_f = a_f^n is the transmittance through n hairs (1 when n = 0), with the density factor d_f
+  applied once, in F_scatter, so that F_scatter vanishes for a directly lit point;
+- the backscattering spread is the A1/A3-weighted mean of the two spreads,
+  sigma_b = (1 + d_b a_f^2) (a_b s1 + a_b^3 s3) / (a_b + a_b^3); the published denominator
+  a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
+- (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
+  the shader (no cancellation as absorption goes to zero) and floored at DENOMINATOR_FLOOR.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .lobes import inverse_cos2, unit_area_gaussian
+
+DENSITY_FRONT = 0.7  # d_f: hair density factor (human hair 0.6 to 0.8)
+DENSITY_BACK = 0.7  # d_b
+DENOMINATOR_FLOOR = 1e-4  # floor of 1 - a_f^2: a lossless, purely forward-scattering fibre
+TABLE_SIZE = 91  # light inclinations theta_i in [-pi/2, pi/2], 2 degrees apart
+TABLE_THETA_I = jnp.linspace(-math.pi / 2, math.pi / 2, TABLE_SIZE)
+
+
+class LobeEnergies(eqx.Module):
+    """Per light inclination (T), lobe (X) and channel: what a shader's single scattering does."""
+
+    front: Float[Array, "T X 3"]  # energy into the front half (forward scattering)
+    back: Float[Array, "T X 3"]  # energy into the back half
+    absorbed: Float[Array, "T 3"]  # 1 - sum of both, computed without cancellation
+    shift: Float[Array, "X"]  # alpha_X, radians, in theta_h
+    variance: Float[Array, "X"]  # beta_X^2, radians^2
+
+
+class DualScatteringTable(eqx.Module):
+    """The model's averaged quantities on the theta_i grid TABLE_THETA_I, per channel (T, 3)."""
+
+    a_f: Float[Array, "T 3"]  # average forward attenuation
+    a_b: Float[Array, "T 3"]  # average backward attenuation
+    beta_f2: Float[Array, "T 3"]  # average forward variance
+    A_b: Float[Array, "T 3"]  # average backscattering attenuation
+    delta_b: Float[Array, "T 3"]  # average backscattering shift
+    sigma_b2: Float[Array, "T 3"]  # average backscattering variance
+
+
+def _weighted_mean(weights, values, axis):
+    """sum(w v) / sum(w); the plain mean of v where all weights vanish (no NaN, no NaN gradient)."""
+    total = jnp.sum(weights, axis=axis)
+    safe = jnp.where(total > 0, total, 1.0)
+    return jnp.where(total > 0, jnp.sum(weights * values, axis=axis) / safe, jnp.mean(values, axis=axis))
+
+
+def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
+    """Average attenuations, shifts and spreads (Zinke et al. 2008, section 4) from lobe energies."""
+    front, back = energies.front, energies.back
+    a_f = jnp.sum(front, axis=1)
+    a_b = jnp.sum(back, axis=1)
+    shift = energies.shift[None, :, None]
+    variance = energies.variance[None, :, None]
+    alpha_f = _weighted_mean(front, shift, axis=1)
+    alpha_b = _weighted_mean(back, shift, axis=1)
+    beta_f2 = _weighted_mean(front, variance, axis=1)
+    beta_b2 = _weighted_mean(back, variance, axis=1)
+
+    one_minus_a_f = a_b + energies.absorbed
+    d = jnp.maximum(one_minus_a_f * (1.0 + a_f), DENOMINATOR_FLOOR)  # 1 - a_f^2
+    a_f2, a_b2 = a_f**2, a_b**2
+    A_1 = a_b * a_f2 / d
+    A_3 = a_b * a_b2 * a_f2 / d**3
+    A_b = A_1 + A_3
+    delta_b = alpha_b * (1.0 - 2.0 * a_b2 / d**2) + alpha_f * (2.0 * d**2 + 4.0 * a_f2 * a_b2) / d**3
+    delta_b = jnp.clip(delta_b, -math.pi / 2, math.pi / 2)  # a longitudinal angle, whatever d is
+    spread_1 = jnp.sqrt(2.0 * beta_f2 + beta_b2)
+    spread_3 = jnp.sqrt(2.0 * beta_f2 + 3.0 * beta_b2)
+    sigma_b = (1.0 + DENSITY_BACK * a_f2) * (spread_1 + a_b2 * spread_3) / (1.0 + a_b2)  # a_b cancelled
+    return DualScatteringTable(a_f, a_b, beta_f2, A_b, delta_b, sigma_b**2)
+
+
+def lookup(table: eqx.Module, theta_i) -> eqx.Module:
+    """Every (T, ...) field of ``table`` linearly interpolated at theta_i (shape S): fields (S, ...)."""
+    position = (jnp.clip(theta_i, -math.pi / 2, math.pi / 2) + math.pi / 2) * ((TABLE_SIZE - 1) / math.pi)
+    lower = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, TABLE_SIZE - 2)
+    t = (position - lower)[..., None]
+
+    def interpolate(field):
+        w = t if field.ndim > 1 else t[..., 0]
+        return field[lower] * (1.0 - w) + field[lower + 1] * w
+
+    return jax.tree_util.tree_map(interpolate, table)
+
+
+class PathToLight(eqx.Module):
+    """What the hairs between a point and the light do to the light (Zinke et al. 2008, 4.1)."""
+
+    direct_fraction: Float[Array, "..."]  # share of the light arriving unscattered
+    transmittance: Float[Array, "... 3"]  # T_f = a_f^n
+    variance: Float[Array, "... 3"]  # sigma_f^2 = n beta_f^2
+
+
+def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
+    """T_f, sigma_f^2 and directFraction for n = hair_count fibres in the way.
+
+    directFraction blends from 1 (n = 0) to 0 (n >= 1), the real-time form of the model's
+    shadow ray, so that images vary continuously with the counts.
+    """
+    n = hair_count[..., None]
+    log_a_f = jnp.log(jnp.maximum(a_f, 1e-30))  # a_f = 0: T_f = 0 for n > 0, 1 for n = 0
+    return PathToLight(
+        direct_fraction=jnp.clip(1.0 - hair_count, 0.0, 1.0),
+        transmittance=jnp.exp(n * log_a_f),
+        variance=n * beta_f2,
+    )
+
+
+def backscattering(theta_h, theta_d, A_b, delta_b, variance):
+    """f_back = 2 A_b g(theta_h - delta_b, variance) / (pi cos^2 theta_d) (Zinke et al. eq. 17)."""
+    return 2.0 * A_b * unit_area_gaussian(theta_h[..., None] - delta_b, variance) * (inverse_cos2(theta_d)[..., None] / math.pi)
+
+
+def combine(path: PathToLight, f_direct, f_back_direct, f_scatter, f_back_scatter, theta_i):
+    """The model's final combination (paper section 5.2.3 pseudo code):
+
+    F_direct = directFraction (f_s_direct + d_b f_back_direct)
+    F_scatter = (T_f - directFraction) d_f (f_s_scatter + pi d_b f_back_scatter)
+    result = (F_direct + F_scatter) cos(theta_i)
+
+    T_f - directFraction is floored at 0: with a fractional count the blend could dip below it.
+    """
+    direct = path.direct_fraction[..., None]
+    F_direct = direct * (f_direct + DENSITY_BACK * f_back_direct)
+    F_scatter = jnp.maximum(path.transmittance - direct, 0.0) * DENSITY_FRONT * (
+        f_scatter + math.pi * DENSITY_BACK * f_back_scatter
+    )
+    return (F_direct + F_scatter) * jnp.cos(theta_i)[..., None]
+
+
+def combine_single(f_direct, hair_count, theta_i):
+    """Without multiple scattering: the directly lit share of the single scattering, f_s cos(theta_i)."""
+    direct = jnp.clip(1.0 - hair_count, 0.0, 1.0)[..., None]
+    return direct * f_direct * jnp.cos(theta_i)[..., None]
