@@ -1,0 +1,128 @@
+"""Mitsuba reference renders: the scene dict builds, renders, and follows the contract's camera.
+
+Small and fast: scalar_rgb, a few straight fibres, 32x32 pixels, low spp.
+"""
+
+import numpy as np
+import pytest
+
+mi = pytest.importorskip("mitsuba")
+
+from afhfit.groom.strands import Groom  # noqa: E402
+from afhfit.reference import BLOND_HAIR, mitsuba_scene_dict, relative_rmse, render_reference  # noqa: E402
+from afhfit.scene import scene_from_dict  # noqa: E402
+
+SIZE = 32
+HALF_WIDTH = 5.0 * np.tan(np.radians(15.0))  # camera at distance 5, horizontal fov 30 degrees
+
+
+def make_scene(direction=(0.0, -0.2, -1.0)):
+    return scene_from_dict({
+        "camera": {"origin": [0, 0, 5], "target": [0, 0, 0], "up": [0, 1, 0], "fov": 30.0,
+                   "width": SIZE, "height": SIZE},
+        "light": [{"name": "front", "direction": list(direction), "irradiance": [2.0, 2.0, 2.0]}],
+    })
+
+
+def fibres(*segments, diameter=0.05) -> Groom:
+    """A groom of straight two-point fibres, each given as (start, end)."""
+    points = np.array([p for segment in segments for p in segment], dtype=np.float32)
+    return Groom(points, np.full(len(points), diameter, np.float32), np.arange(0, len(points) + 1, 2))
+
+
+def render(groom, spp=64, seed=0):
+    scene = make_scene()
+    return render_reference(scene, groom, scene.lights[0], bsdf=BLOND_HAIR, spp=spp, max_depth=8,
+                            seed=seed, variant="scalar_rgb")
+
+
+def film_coordinate(world: float) -> float:
+    """Film position (pixels from the left or top edge) of a point at ``world`` units right/up of the target."""
+    return (world / HALF_WIDTH + 1.0) * SIZE / 2.0
+
+
+def centroid(weights: np.ndarray) -> float:
+    return float(np.sum(weights * (np.arange(len(weights)) + 0.5)) / np.sum(weights))
+
+
+def test_scene_dict_matches_the_scene(tmp_path):
+    scene = make_scene()
+    curves = tmp_path / "c.txt"
+    curves.write_text("0 -1 0 0.02\n0 1 0 0.02\n")
+    d = mitsuba_scene_dict(scene, None, scene.lights[0], bsdf={"eumelanin": 0.3}, spp=4,
+                           max_depth=12, seed=3, width=16, height=8, curves=curves)
+    assert d["sensor"]["fov_axis"] == "x" and d["sensor"]["fov"] == 30.0
+    assert (d["sensor"]["film"]["width"], d["sensor"]["film"]["height"]) == (16, 8)
+    assert d["sensor"]["film"]["pixel_format"] == "rgba"
+    assert d["integrator"] == {"type": "path", "max_depth": 12, "hide_emitters": True}
+    assert d["hair"]["type"] == "linearcurve" and d["hair"]["bsdf"]["type"] == "hair"
+    np.testing.assert_allclose(d["light"]["direction"], scene.lights[0].direction)
+    assert mi.load_dict(d) is not None
+
+
+def test_vertical_fibre_on_the_right_appears_at_the_predicted_column():
+    x = 0.5
+    image = render(fibres([(x, -1.0, 0.0), (x, 1.0, 0.0)]))
+    assert image.shape == (SIZE, SIZE, 4) and image.dtype == np.float32
+    coverage = image[:, :, 3].sum(axis=0)  # per column
+    assert centroid(coverage) == pytest.approx(film_coordinate(x), abs=0.5)
+    assert centroid(coverage) > SIZE / 2  # +x is on the right
+
+
+def test_horizontal_fibre_above_appears_in_the_top_half_rows():
+    y = 0.6
+    image = render(fibres([(-1.0, y, 0.0), (1.0, y, 0.0)]))
+    coverage = image[:, :, 3].sum(axis=1)  # per row; row 0 is the top of the image
+    assert centroid(coverage) == pytest.approx(film_coordinate(-y), abs=0.5)
+    assert centroid(coverage) < SIZE / 2
+
+
+def test_alpha_is_coverage_and_zero_off_the_hair():
+    diameter = 0.05
+    image = render(fibres([(0.0, -1.0, 0.0), (0.0, 1.0, 0.0)], diameter=diameter), spp=128)
+    alpha = image[:, :, 3]
+    pixel = 2.0 * HALF_WIDTH / SIZE
+    row = alpha[SIZE // 2]  # a row the fibre crosses: total coverage = its width in pixels
+    assert row.sum() == pytest.approx(diameter / pixel, rel=0.2)
+    off = np.abs(np.arange(SIZE) + 0.5 - SIZE / 2) > 2
+    assert np.all(alpha[:, off] == 0.0)
+    assert np.all(image[:, off, :3] == 0.0)  # hidden emitter, black background
+    assert image[..., :3].max() > 0.0  # the lit fibre is not black
+
+
+def test_renders_with_different_seeds_differ_only_by_noise():
+    groom = fibres(*[((x, -1.0, 0.0), (x, 1.0, 0.0)) for x in np.linspace(-0.6, 0.6, 7)], diameter=0.25)
+    a, b = render(groom, seed=1), render(groom, seed=2)
+    assert not np.array_equal(a, b)
+    assert 0.0 < relative_rmse(a, b) < 0.5
+
+
+def project(point, origin, target, up, fov, width, height):
+    """(col, row) film position of ``point`` by the contract's pinhole camera, computed here by hand."""
+    forward = (target - origin) / np.linalg.norm(target - origin)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(right, forward)
+    v = point - origin
+    tan_half = np.tan(np.radians(fov) / 2.0)
+    x = np.dot(v, right) / np.dot(v, forward) / tan_half  # -1..1 across the width
+    y = np.dot(v, true_up) / np.dot(v, forward) / (tan_half * height / width)
+    return (x + 1.0) * width / 2.0, (1.0 - y) * height / 2.0
+
+
+def test_blob_seen_by_an_oblique_camera_lands_where_the_contract_projects_it():
+    origin, target, up = np.array([3.0, 1.5, 4.0]), np.array([0.2, -0.1, 0.0]), np.array([0.0, 1.0, 0.0])
+    width, height, fov = 40, 24, 35.0
+    point = np.array([0.5, 0.4, -0.3])
+    scene = scene_from_dict({
+        "camera": {"origin": origin.tolist(), "target": target.tolist(), "up": up.tolist(), "fov": fov,
+                   "width": width, "height": height},
+        "light": [{"name": "key", "direction": [-1.0, -1.0, -1.0]}],
+    })
+    blob = fibres((point - [0.0, 0.02, 0.0], point + [0.0, 0.02, 0.0]), diameter=0.08)
+    alpha = render_reference(scene, blob, scene.lights[0], bsdf=BLOND_HAIR, spp=64, max_depth=4,
+                             variant="scalar_rgb")[:, :, 3]
+    assert alpha.shape == (height, width)
+    col, row = project(point, origin, target, up, fov, width, height)
+    assert centroid(alpha.sum(axis=0)) == pytest.approx(col, abs=0.5)
+    assert centroid(alpha.sum(axis=1)) == pytest.approx(row, abs=0.5)
