@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from ..errors import InputError
-from . import afc
+from . import afc, production, research
 from .base import AbstractShader, ShadingGeometry, geometry
 
 
@@ -24,6 +24,8 @@ class ShaderKind:
 
 SHADERS: dict[str, ShaderKind] = {
     "afc": ShaderKind("afc", afc.AFCShader, afc.params_from_values, afc.values_from_params),
+    "research": ShaderKind("research", research.ResearchShader, research.params_from_values, research.values_from_params),
+    "production": ShaderKind("production", production.ProductionShader, production.params_from_values, production.values_from_params),
 }
 
 

@@ -33,6 +33,8 @@ from .lobes import (
 )
 
 LOBES = ("r", "tt", "trt")  # the order of the lobe axis in every per-lobe array
+INTENSITY_FLOOR = 1e-12  # below this every lobe counts as off in the normalisation
+ENERGY_FLOOR = 1e-20  # a white energy below this (a lobe outside the directions) normalises to 0
 SQRT2 = math.sqrt(2.0)
 
 
@@ -119,7 +121,7 @@ def longitudinal(theta_h, shift, width):
 
 def azimuthal_r(phi):
     """N'_R = cos(phi / 2) (eq. 6), phi in [-pi, pi]."""
-    return jnp.cos(0.5 * phi)
+    return jnp.maximum(jnp.cos(0.5 * phi), 0.0)  # float32 pi exceeds pi: keep the root at 0
 
 
 def azimuthal_tt(phi, azimuthal_width):
@@ -129,7 +131,7 @@ def azimuthal_tt(phi, azimuthal_width):
 
 def azimuthal_trt_minus_glints(phi):
     """N'_TRT-G = cos(phi / 2) (eq. 8)."""
-    return jnp.cos(0.5 * phi)
+    return azimuthal_r(phi)
 
 
 def azimuthal_glints(phi, glint_angle, glint_intensity, glint_width):
@@ -244,15 +246,23 @@ class NormalisedLobes(eqx.Module):
 
 def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
     """Normalise f'_s per light inclination by the energy of its white version (eq. 13; see the
-    module docstring for why white)."""
+    module docstring for why white).
+
+    The normalisation does not depend on the overall scale of the intensities, so they are first
+    divided by their maximum (floored): vanishing intensities then stay as well conditioned, in
+    value and gradient, as ordinary ones.
+    """
     shift, width, color, intensity = _lobe_shifts_and_widths(c)
     front_mass, back_mass = azimuthal_masses(c, lobes)
     present = jnp.asarray([x in lobes for x in LOBES], dtype=jnp.float32)
+    scale = 1.0 / jnp.maximum(jnp.max(present * intensity), INTENSITY_FLOOR)
+    relative = present * intensity * scale
     energy_theta = longitudinal_energy(ds.TABLE_THETA_I[:, None], shift, width)  # (T, X)
-    white_front = energy_theta * (present * intensity * front_mass)
-    white_back = energy_theta * (present * intensity * back_mass)
+    white_front = energy_theta * (relative * front_mass)
+    white_back = energy_theta * (relative * back_mass)
     total = jnp.sum(white_front + white_back, axis=1)  # (T,)
-    inverse = jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
+    has_energy = total > ENERGY_FLOOR
+    inverse = jnp.where(has_energy, 1.0 / jnp.where(has_energy, total, 1.0), 0.0)
     w_front = (white_front * inverse[:, None])[..., None]  # (T, X, 1)
     w_back = (white_back * inverse[:, None])[..., None]
     energies = ds.LobeEnergies(
@@ -262,7 +272,7 @@ def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
         shift=shift,
         variance=width**2,
     )
-    return NormalisedLobes(energies, inverse)
+    return NormalisedLobes(energies, inverse * scale)
 
 
 def forward_scattering(c: LobeControls, lobes, theta_h, theta_d, variance_f):
@@ -332,9 +342,11 @@ class AFCShader(AbstractShader):
         return ds.dual_scattering_table(normalised.energies), normalised.inverse_energy
 
     def radiance(self, params: AFCParams, geom: ShadingGeometry):
-        f_direct = self.single_scattering(params, geom)
-        if not self.multiple:
-            return ds.combine_single(f_direct, geom.hair_count, geom.theta_i)
+        single = ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.theta_i)
+        return single + self.multiple_scattering(params, geom) if self.multiple else single
+
+    def multiple_scattering(self, params: AFCParams, geom: ShadingGeometry):
+        """Dual Scattering on f'_s^norm with the F.S. and B.S. adjusts (5.2.3), per unit irradiance."""
         table, inverse_energy = self.multiple_scattering_table(params)
         at = ds.lookup(table, geom.theta_i)
         inverse_energy = ds.lookup(inverse_energy, geom.theta_i)
@@ -348,9 +360,10 @@ class AFCShader(AbstractShader):
         f_back_scatter = back_adjust * ds.backscattering(
             theta_h, theta_d, at.A_b, back_centre, back_variance + path.variance
         )
-        f_scatter = forward_scattering(params.multiple_scattering_lobes, self.multiple, theta_h, theta_d, path.variance)
+        lobes = params.multiple_scattering_lobes
+        f_scatter = forward_scattering(lobes, self.multiple, theta_h, theta_d, path.variance)
         f_scatter = (params.forward_color * params.forward_intensity) * f_scatter * inverse_energy[..., None]
-        return ds.combine(path, f_direct, f_back_direct, f_scatter, f_back_scatter, geom.theta_i)
+        return ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.theta_i)
 
 
 # ---------------------------------------------------------------- preset values

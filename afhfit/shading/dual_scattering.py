@@ -36,6 +36,7 @@ from .lobes import inverse_cos2, unit_area_gaussian
 
 DENSITY_FRONT = 0.7  # d_f: hair density factor (human hair 0.6 to 0.8)
 DENSITY_BACK = 0.7  # d_b
+WEIGHT_FLOOR = 1e-12  # energy fractions below this do not weight the averaged shifts and widths
 DENOMINATOR_FLOOR = 1e-4  # floor of 1 - a_f^2: a lossless, purely forward-scattering fibre
 TABLE_SIZE = 91  # light inclinations theta_i in [-pi/2, pi/2], 2 degrees apart
 TABLE_THETA_I = jnp.linspace(-math.pi / 2, math.pi / 2, TABLE_SIZE)
@@ -63,10 +64,12 @@ class DualScatteringTable(eqx.Module):
 
 
 def _weighted_mean(weights, values, axis):
-    """sum(w v) / sum(w); the plain mean of v where all weights vanish (no NaN, no NaN gradient)."""
+    """sum(w v) / sum(w), or the plain mean of v where the weights carry a negligible share of
+    the energy (below WEIGHT_FLOOR): no NaN, and no overflow in the gradient, as they vanish."""
     total = jnp.sum(weights, axis=axis)
-    safe = jnp.where(total > 0, total, 1.0)
-    return jnp.where(total > 0, jnp.sum(weights * values, axis=axis) / safe, jnp.mean(values, axis=axis))
+    enough = total > WEIGHT_FLOOR
+    safe = jnp.where(enough, total, 1.0)
+    return jnp.where(enough, jnp.sum(weights * values, axis=axis) / safe, jnp.mean(values, axis=axis))
 
 
 def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
@@ -136,21 +139,23 @@ def backscattering(theta_h, theta_d, A_b, delta_b, variance):
     return 2.0 * A_b * unit_area_gaussian(theta_h[..., None] - delta_b, variance) * (inverse_cos2(theta_d)[..., None] / math.pi)
 
 
-def combine(path: PathToLight, f_direct, f_back_direct, f_scatter, f_back_scatter, theta_i):
-    """The model's final combination (paper section 5.2.3 pseudo code):
+def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter, theta_i):
+    """The multiple-scattering part of the model's combination (paper 5.2.3 pseudo code):
 
     F_direct = directFraction (f_s_direct + d_b f_back_direct)
     F_scatter = (T_f - directFraction) d_f (f_s_scatter + pi d_b f_back_scatter)
     result = (F_direct + F_scatter) cos(theta_i)
 
-    T_f - directFraction is floored at 0: with a fractional count the blend could dip below it.
+    less its single-scattering term directFraction f_s_direct cos(theta_i) (combine_single), so
+    that the two parts can be computed, tested and switched off apart. T_f - directFraction is
+    floored at 0: with a fractional count the blend could dip below it.
     """
     direct = path.direct_fraction[..., None]
-    F_direct = direct * (f_direct + DENSITY_BACK * f_back_direct)
-    F_scatter = jnp.maximum(path.transmittance - direct, 0.0) * DENSITY_FRONT * (
+    local = direct * DENSITY_BACK * f_back_direct
+    scattered = jnp.maximum(path.transmittance - direct, 0.0) * DENSITY_FRONT * (
         f_scatter + math.pi * DENSITY_BACK * f_back_scatter
     )
-    return (F_direct + F_scatter) * jnp.cos(theta_i)[..., None]
+    return (local + scattered) * jnp.cos(theta_i)[..., None]
 
 
 def combine_single(f_direct, hair_count, theta_i):

@@ -1,0 +1,386 @@
+"""The "research" shader of the paper's evaluation (section 7): Marschner et al. 2003 from
+physically based controls, with Dual Scattering for the multiple scattering.
+
+Single scattering is the fibre scattering function of Marschner et al. in the form of pbrt-v4's
+HairBxDF (Chiang et al. 2016): d'Eon et al. 2011's longitudinal term M_p, the attenuation A_p of
+the paths p = 0 (R), 1 (TT), 2 (TRT) from Fresnel and absorption, a residual p >= 3 term, and a
+logistic azimuthal term N_p around Marschner's exit azimuth Phi(p, h). The renderer's fibres are
+thinner than a pixel, so the shader returns the function averaged over the offset h across the
+fibre (Gauss-Legendre, H_NODES nodes):
+
+    S(theta_i, theta_r, phi) = 1/2 int_{-1}^{1} sum_p M_p(theta_i, theta_r) A_p(h) N_p(phi - Phi(p, h)) dh,
+
+per unit solid angle, so that the energy int S cos(theta_r) dtheta_r dphi is the h-average of
+sum_p A_p, which is 1 without absorption (the white furnace).
+
+Choices, where pbrt and Marschner differ:
+- A_p, gamma_t and the path length use the *light's* inclination theta_i and offset h (Marschner's
+  incident parametrisation; pbrt uses the outgoing direction). M_p is tilted on the light's side
+  too. Then every M_p integrates to exactly 1 over theta_r, and the lobe energies that Dual
+  Scattering needs are 1D integrals over h, exact to quadrature precision.
+- The cuticle tilt rotates the light's inclination by 2 alpha, -alpha, -4 alpha for R, TT, TRT
+  (pbrt's sin2kAlpha / cos2kAlpha rotation, written with angles, cos folded to |cos| as pbrt
+  does), so the lobes peak at theta_h = -alpha, alpha/2, 2 alpha: the sign of Marschner's
+  alpha_R < 0 and of the afc shader's default r_shift. (pbrt's rotation has the opposite sign
+  convention; Marschner's own TRT shift is 3 alpha/2 where pbrt's rotation gives 2 alpha.)
+- ``absorption`` is pbrt's sigma_a: the transmittance of one crossing is
+  exp(-sigma_a 2 cos(gamma_t) / cos(theta_t)), i.e. per unit fibre radius as the chord is written
+  (pbrt's documentation calls the value "with respect to the diameter"); the same numbers as pbrt
+  and Mitsuba take, and as the pigment formula of MODEL-NOTES.md gives.
+
+Multiple scattering is dual_scattering.py driven by this function's own lobe energies (the front
+and back halves of each p), shifts (above) and variances (v_p / 4 in theta_h), computed in the
+traced graph on dual_scattering.TABLE_THETA_I; the combination is the plain model's (no adjusts,
+no normalisation: the function already conserves energy).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import i0e
+
+from . import dual_scattering as ds
+from .base import AbstractShader, ShadingGeometry
+from .controls import Control, fields_from_values, reject_unknown, values_from_fields
+
+LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: the lobe axis P
+TILT_ROTATION = (2.0, -1.0, -4.0, 0.0)  # theta_i' = theta_i + k_p alpha (pbrt's 2k alpha terms)
+H_NODES = 16  # Gauss-Legendre nodes over the fibre offset h in [-1, 1]
+_H, _H_WEIGHTS = np.polynomial.legendre.leggauss(H_NODES)
+SQRT_PI_OVER_8 = math.sqrt(math.pi / 8.0)
+
+# Blond hair: eumelanin 0.3, pheomelanin 0.1 through the pigment formula of MODEL-NOTES.md.
+EUMELANIN_SIGMA_A = (0.419, 0.697, 1.37)
+PHEOMELANIN_SIGMA_A = (0.187, 0.4, 1.05)
+
+
+def sigma_a_from_pigments(eumelanin: float, pheomelanin: float) -> tuple[float, float, float]:
+    """sigma_a = eumelanin (0.419, 0.697, 1.37) + pheomelanin (0.187, 0.4, 1.05) (pbrt, Mitsuba)."""
+    return tuple(round(eumelanin * e + pheomelanin * p, 4) for e, p in zip(EUMELANIN_SIGMA_A, PHEOMELANIN_SIGMA_A))
+
+
+class ResearchParams(eqx.Module):
+    """The physically based controls (angles in radians, absorption per channel)."""
+
+    ior: jnp.ndarray
+    absorption: jnp.ndarray
+    cuticle_tilt: jnp.ndarray
+    longitudinal_roughness: jnp.ndarray
+    azimuthal_roughness: jnp.ndarray
+    intensity: jnp.ndarray
+
+    # Defaults: Mitsuba's hair BSDF (eta 1.55, roughness 0.3 / 0.3, scale tilt 2 degrees) with a
+    # blond absorption.
+    CONTROLS: ClassVar[dict[str, Control]] = {
+        "ior": Control(1.55, 1.1, 3.0, "", "index of refraction of the fibre, eta"),
+        "absorption": Control(sigma_a_from_pigments(0.3, 0.1), 0.0, 20.0, "rgb",
+                              "sigma_a per channel, pbrt's units (see the module docstring)"),
+        "cuticle_tilt": Control(2.0, -10.0, 10.0, "deg", "tilt alpha of the cuticle scales"),
+        "longitudinal_roughness": Control(0.3, 0.05, 1.0, "", "beta_m, pbrt's longitudinal roughness"),
+        "azimuthal_roughness": Control(0.3, 0.05, 1.0, "", "beta_n, pbrt's azimuthal roughness"),
+        "intensity": Control(1.0, 0.0, 1000.0, "", "overall scale of the radiance (exposure)"),
+    }
+
+
+# ---------------------------------------------------------------- roughness maps
+
+
+def longitudinal_variance(beta_m):
+    """v_p of M_p: v = (0.726 b + 0.812 b^2 + 3.7 b^20)^2, v_TT = v/4, v_TRT = v_p>=3 = 4 v
+    (Chiang et al. 2016 eq. 7, pbrt-v4 HairBxDF)."""
+    v = jnp.square(0.726 * beta_m + 0.812 * beta_m**2 + 3.7 * beta_m**20)
+    return jnp.stack([v, 0.25 * v, 4.0 * v, 4.0 * v])
+
+
+def logistic_scale(beta_n):
+    """s = sqrt(pi/8) (0.265 b + 1.194 b^2 + 5.372 b^22) (Chiang et al. 2016 eq. 8)."""
+    return SQRT_PI_OVER_8 * (0.265 * beta_n + 1.194 * beta_n**2 + 5.372 * beta_n**22)
+
+
+# ---------------------------------------------------------------- longitudinal term M_p
+
+
+def tilted_inclination(theta_i, k, alpha):
+    """theta_i' = theta_i + k alpha, folded back into [-pi/2, pi/2]: pbrt's rotation
+    sin theta' = sin theta cos(k alpha) + cos theta sin(k alpha), cos theta' -> |cos theta'|."""
+    t = theta_i + k * alpha
+    return jnp.where(t > math.pi / 2, math.pi - t, jnp.where(t < -math.pi / 2, -math.pi - t, t))
+
+
+def longitudinal(theta_i, theta_r, v):
+    """M_p = exp(-sin theta_i sin theta_r / v) I0(cos theta_i cos theta_r / v) / (2 v sinh(1/v))
+    (d'Eon et al. 2011 eq. 7; pbrt's Mp).
+
+    Written as i0e(a) exp(-2 sin^2((theta_i + theta_r)/2) / v) / (v (1 - exp(-2/v))): the large
+    terms a - b - 1/v cancel analytically, so any v (0.0004 to 100) is stable in float32, and
+    int M_p cos(theta_r) dtheta_r = 1 exactly for every theta_i.
+    """
+    a = jnp.maximum(jnp.cos(theta_i) * jnp.cos(theta_r), 0.0) / v
+    exponent = -2.0 * jnp.square(jnp.sin(0.5 * (theta_i + theta_r))) / v
+    return i0e(a) * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v))
+
+
+def lobe_longitudinals(theta_i, theta_r, alpha, variance):
+    """M_p for every lobe, the light's inclination tilted per lobe: (..., P)."""
+    k = jnp.asarray(TILT_ROTATION, dtype=jnp.result_type(alpha))
+    tilted = tilted_inclination(jnp.asarray(theta_i)[..., None], k, alpha)
+    return longitudinal(tilted, jnp.asarray(theta_r)[..., None], variance)
+
+
+# ---------------------------------------------------------------- attenuation A_p
+
+
+def fresnel(cos_theta, eta):
+    """(F, 1 - F): unpolarised Fresnel reflectance of a dielectric of index eta > 1 from outside
+    (pbrt's FrDielectric); 1 - F = 2 eta c c_t (1/(c + eta c_t)^2 + 1/(eta c + c_t)^2) exactly,
+    without cancellation at grazing incidence."""
+    c = jnp.clip(cos_theta, 0.0, 1.0)
+    c_t = jnp.sqrt(1.0 - (1.0 - c**2) / eta**2)
+    r_perp = (c - eta * c_t) / (c + eta * c_t)
+    r_par = (eta * c - c_t) / (eta * c + c_t)
+    reflectance = 0.5 * (r_perp**2 + r_par**2)
+    transmittance = 2.0 * eta * c * c_t * (1.0 / (c + eta * c_t) ** 2 + 1.0 / (eta * c + c_t) ** 2)
+    return reflectance, transmittance
+
+
+def refraction(theta_i, h, eta):
+    """(gamma_i, gamma_t, cos theta_t): the offset angle gamma_i = asin h and its refracted angle
+    in the normal plane, sin gamma_t = h / eta' with Bravais' eta' = sqrt(eta^2 - sin^2 theta) /
+    cos theta (Marschner et al. 2003 section 4.1; written h cos theta / sqrt(eta^2 - sin^2 theta),
+    finite at grazing), and the refracted inclination, sin theta_t = sin theta_i / eta."""
+    sin_i, cos_i = jnp.sin(theta_i), jnp.cos(theta_i)
+    sin_gamma_t = h * (cos_i / jnp.sqrt(eta**2 - sin_i**2))[..., None]
+    cos_theta_t = jnp.sqrt(1.0 - (sin_i / eta) ** 2)
+    return jnp.arcsin(h), jnp.arcsin(sin_gamma_t), cos_theta_t
+
+
+def crossing_transmittance(sigma_a, gamma_t, cos_theta_t):
+    """(T, 1 - T) of one crossing: T = exp(-sigma_a 2 cos(gamma_t) / cos(theta_t)) (Beer; pbrt)."""
+    optical_depth = sigma_a * (2.0 * jnp.cos(gamma_t) / cos_theta_t[..., None])[..., None]
+    return jnp.exp(-optical_depth), -jnp.expm1(-optical_depth)
+
+
+def attenuations(f, one_minus_f, T, one_minus_T):
+    """A_p of pbrt's Ap and the fraction absorbed, on (..., H) offsets and 3 channels.
+
+    A_0 = f, A_1 = (1 - f)^2 T, A_2 = A_1 T f, A_>=3 = A_2 T f / (1 - T f) (Marschner eq. 9,
+    Chiang et al. eq. 6), and absorbed = 1 - sum_p A_p = (1 - f)(1 - T) / (1 - T f). With
+    r = (1 - f) / (1 - T f), 1 - T f = (1 - T) + T (1 - f), both exactly: no cancellation as
+    absorption vanishes (r -> 1) and no 0/0 at f = 1, T = 1 (r = 1 there, its limit along T = 1).
+    Returns A (..., H, P, 3) and absorbed (..., H, 3).
+    """
+    f, g = f[..., None], one_minus_f[..., None]
+    denominator = one_minus_T + T * g
+    safe = jnp.where(denominator > 0, denominator, 1.0)
+    r = jnp.where(denominator > 0, g / safe, 1.0)
+    a_0 = jnp.broadcast_to(f, T.shape)
+    a_1 = g**2 * T
+    a_2 = a_1 * T * f
+    a_3 = g * r * T**3 * f**2
+    return jnp.stack([a_0, a_1, a_2, a_3], axis=-2), one_minus_T * r
+
+
+# ---------------------------------------------------------------- azimuthal term N_p
+
+
+def exit_azimuth(p, gamma_i, gamma_t):
+    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (Marschner et al. 2003 eq. 3)."""
+    return 2.0 * p * gamma_t - 2.0 * gamma_i + p * math.pi
+
+
+def wrap_angle(x):
+    """x moved by a multiple of 2 pi into [-pi, pi)."""
+    return x - 2.0 * math.pi * jnp.floor((x + math.pi) / (2.0 * math.pi))
+
+
+def trimmed_logistic(x, s):
+    """The logistic density e^{-|x|/s} / (s (1 + e^{-|x|/s})^2) normalised over [-pi, pi]
+    (pbrt's TrimmedLogistic; its CDF mass there is tanh(pi / (2 s)))."""
+    e = jnp.exp(-jnp.abs(x) / s)
+    return e / (s * jnp.square(1.0 + e)) / jnp.tanh(math.pi / (2.0 * s))
+
+
+def trimmed_logistic_cdf(x, s):
+    """int_{-pi}^{x} trimmed_logistic, x in [-pi, pi]: (tanh(x/2s) + tanh(pi/2s)) / (2 tanh(pi/2s))."""
+    t = jnp.tanh(math.pi / (2.0 * s))
+    return 0.5 * (jnp.tanh(x / (2.0 * s)) + t) / t
+
+
+def periodic_cdf(x, s):
+    """int_{-pi}^{x} of the 2 pi-periodic trimmed logistic, for any x: k + CDF(x - 2 pi k)."""
+    k = jnp.floor((x + math.pi) / (2.0 * math.pi))
+    return k + trimmed_logistic_cdf(x - 2.0 * math.pi * k, s)
+
+
+def azimuthal(phi, exit_phi, s):
+    """N_p(phi) = TrimmedLogistic(phi - Phi(p, h) wrapped into [-pi, pi], s) (pbrt's Np)."""
+    return trimmed_logistic(wrap_angle(phi - exit_phi), s)
+
+
+def azimuthal_back_mass(exit_phi, s):
+    """int_{|phi| < pi/2} N_p dphi = C(pi/2 - Phi) - C(-pi/2 - Phi), C the periodic CDF (closed form)."""
+    return periodic_cdf(math.pi / 2 - exit_phi, s) - periodic_cdf(-math.pi / 2 - exit_phi, s)
+
+
+# ---------------------------------------------------------------- the fibre across its width
+
+
+class FibreCrossing(eqx.Module):
+    """What the light from inclination theta_i does at each Gauss-Legendre offset h_j (..., H)."""
+
+    weight: jnp.ndarray  # (H,) w_j / 2: the h-average
+    attenuation: jnp.ndarray  # (..., H, P, 3) A_p(h_j)
+    absorbed: jnp.ndarray  # (..., H, 3)
+    exit_azimuth: jnp.ndarray  # (..., H, P - 1) Phi(p, h_j) for p = 0, 1, 2
+
+
+def fibre_crossing(params: ResearchParams, theta_i) -> FibreCrossing:
+    dtype = jnp.result_type(params.ior, jnp.asarray(theta_i))
+    h = jnp.asarray(_H, dtype)
+    theta_i = jnp.asarray(theta_i, dtype)
+    gamma_i, gamma_t, cos_theta_t = refraction(theta_i, h, params.ior)
+    f, one_minus_f = fresnel(jnp.cos(theta_i)[..., None] * jnp.cos(gamma_i), params.ior)
+    T, one_minus_T = crossing_transmittance(params.absorption, gamma_t, cos_theta_t)
+    attenuation, absorbed = attenuations(f, one_minus_f, T, one_minus_T)
+    exits = jnp.stack([exit_azimuth(p, gamma_i, gamma_t) for p in range(3)], axis=-1)
+    return FibreCrossing(jnp.asarray(0.5 * _H_WEIGHTS, dtype), attenuation, absorbed, exits)
+
+
+def azimuthal_factors(params: ResearchParams, crossing: FibreCrossing, phi):
+    """1/2 int A_p(h) N_p(phi - Phi(p, h)) dh for every p, the residual's N = 1/(2 pi): (..., P, 3)."""
+    s = logistic_scale(params.azimuthal_roughness)
+    n = azimuthal(jnp.asarray(phi)[..., None, None], crossing.exit_azimuth, s)  # (..., H, 3 lobes)
+    n = jnp.concatenate([n, jnp.full(n.shape[:-1] + (1,), 1.0 / (2.0 * math.pi), n.dtype)], axis=-1)
+    return jnp.einsum("h,...hp,...hpc->...pc", crossing.weight, n, crossing.attenuation)
+
+
+def broadcast_geometry(geom: ShadingGeometry) -> ShadingGeometry:
+    """Every field of ``geom`` broadcast to their common shape."""
+    fields = (geom.theta_i, geom.theta_r, geom.phi, geom.hair_count, geom.strand_random)
+    return ShadingGeometry(*jnp.broadcast_arrays(*(jnp.asarray(x) for x in fields)))
+
+
+def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=frozenset(LOBES)):
+    """{lobe: intensity M_p N_p-averaged} for the lobes asked for: the terms of S, RGB (..., 3)."""
+    geom = broadcast_geometry(geom)
+    crossing = fibre_crossing(params, geom.theta_i)
+    variance = longitudinal_variance(params.longitudinal_roughness)
+    m = lobe_longitudinals(geom.theta_i, geom.theta_r, params.cuticle_tilt, variance)  # (..., P)
+    n = azimuthal_factors(params, crossing, geom.phi)  # (..., P, 3)
+    terms = params.intensity * m[..., None] * n
+    return {name: terms[..., k, :] for k, name in enumerate(LOBES) if name in lobes}
+
+
+# ---------------------------------------------------------------- Dual Scattering inputs
+
+
+def lobe_shifts(alpha):
+    """alpha_p in theta_h: -k_p alpha / 2, i.e. -alpha, alpha/2, 2 alpha, 0 (the peaks of M_p)."""
+    return -0.5 * jnp.asarray(TILT_ROTATION, dtype=jnp.result_type(alpha)) * alpha
+
+
+def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEnergies:
+    """Front (|phi| > pi/2) and back energies of each p on TABLE_THETA_I: M_p integrates to 1 over
+    theta_r, so E_p = 1/2 int A_p(h) m_p(h) dh with m_p Np's mass in the half (closed form; the
+    residual's is 1/2). Lobes left out count as absorbed, so front + back + absorbed = 1."""
+    crossing = fibre_crossing(params, ds.TABLE_THETA_I)
+    s = logistic_scale(params.azimuthal_roughness)
+    back_mass = azimuthal_back_mass(crossing.exit_azimuth, s)  # (T, H, 3 lobes)
+    back_mass = jnp.concatenate([back_mass, jnp.full(back_mass.shape[:-1] + (1,), 0.5, back_mass.dtype)], axis=-1)
+    back = jnp.einsum("h,thp,thpc->tpc", crossing.weight, back_mass, crossing.attenuation)
+    front = jnp.einsum("h,thp,thpc->tpc", crossing.weight, 1.0 - back_mass, crossing.attenuation)
+    absorbed = jnp.einsum("h,thc->tc", crossing.weight, crossing.absorbed)
+    present = jnp.asarray([x in lobes for x in LOBES], dtype=front.dtype)[None, :, None]
+    absorbed = absorbed + jnp.sum((1.0 - present) * (front + back), axis=1)
+    return ds.LobeEnergies(
+        front=front * present,
+        back=back * present,
+        absorbed=absorbed,
+        shift=lobe_shifts(params.cuticle_tilt),
+        variance=0.25 * longitudinal_variance(params.longitudinal_roughness),  # v_p in theta_r + theta_i
+    )
+
+
+def forward_scattering(params: ResearchParams, front_energy, theta_i, theta_r, variance_f):
+    """f_s^scatter = sum_p M^G_p N^G_p (Zinke et al. 2008 eq. 13, with M_p for the Gaussians).
+
+    N^G_p = E_p,front(theta_i) / pi, the average of A_p N_p over the front half of azimuths;
+    M^G_p = M_p convolved with the forward spread sigma_f^2 (theta_h): the d'Eon lobe of variance
+    v_p + 4 sigma_f^2 (its variance in theta_i + theta_r), which keeps integrating to 1.
+    front_energy (..., P, 3), variance_f (..., 3).
+    """
+    variance = longitudinal_variance(params.longitudinal_roughness)  # (P,)
+    spread = variance[:, None] + 4.0 * variance_f[..., None, :]  # (..., P, 3)
+    k = jnp.asarray(TILT_ROTATION, dtype=spread.dtype)
+    tilted = tilted_inclination(jnp.asarray(theta_i)[..., None], k, params.cuticle_tilt)[..., None]
+    m_g = longitudinal(tilted, jnp.asarray(theta_r)[..., None, None], spread)
+    return jnp.sum(m_g * front_energy, axis=-2) / math.pi
+
+
+# ---------------------------------------------------------------- the shader
+
+
+class ResearchShader(AbstractShader):
+    """Marschner single scattering plus Dual Scattering; the fields say which lobes are computed.
+
+    ``single``: lobes of the single scattering; ``multiple``: lobes feeding Dual Scattering
+    (empty: none). Both are static, so a component left out is absent from the traced graph.
+    """
+
+    single: frozenset[str] = eqx.field(static=True, default=frozenset(LOBES))
+    multiple: frozenset[str] = eqx.field(static=True, default=frozenset(LOBES))
+    name: ClassVar[str] = "research"
+
+    @classmethod
+    def for_params(cls, params: ResearchParams, free: frozenset[str] = frozenset()) -> "ResearchShader":
+        """Every lobe is physically on; all are left out only when ``intensity`` is fixed at zero."""
+        if "intensity" not in free and float(params.intensity) == 0.0:
+            return cls(single=frozenset(), multiple=frozenset())
+        return cls()
+
+    def single_scattering(self, params: ResearchParams, geom: ShadingGeometry):
+        if not self.single:
+            return jnp.zeros(broadcast_geometry(geom).theta_i.shape + (3,))
+        return sum(scattering_components(params, geom, self.single).values())
+
+    def multiple_scattering_table(self, params: ResearchParams):
+        """The lobe energies and Dual Scattering's tables: once per evaluation, not per point."""
+        energies = lobe_energies(params, self.multiple)
+        return energies, ds.dual_scattering_table(energies)
+
+    def radiance(self, params: ResearchParams, geom: ShadingGeometry):
+        single = ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.theta_i)
+        return single + self.multiple_scattering(params, geom) if self.multiple else single
+
+    def multiple_scattering(self, params: ResearchParams, geom: ShadingGeometry):
+        """Plain Dual Scattering (Zinke et al. 2008) on S, per unit irradiance, times ``intensity``."""
+        geom = broadcast_geometry(geom)
+        energies, table = self.multiple_scattering_table(params)
+        at = ds.lookup(table, geom.theta_i)
+        size = energies.front.shape[0]
+        front = ds.lookup(energies.front.reshape(size, -1), geom.theta_i)
+        front = front.reshape(front.shape[:-1] + energies.front.shape[1:])  # (..., P, 3)
+        path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
+        theta_h, theta_d = 0.5 * (geom.theta_i + geom.theta_r), 0.5 * (geom.theta_r - geom.theta_i)
+        f_back_direct = ds.backscattering(theta_h, theta_d, at.A_b, at.delta_b, at.sigma_b2)
+        f_back_scatter = ds.backscattering(theta_h, theta_d, at.A_b, at.delta_b, at.sigma_b2 + path.variance)
+        f_scatter = forward_scattering(params, front, geom.theta_i, geom.theta_r, path.variance)
+        return params.intensity * ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.theta_i)
+
+
+# ---------------------------------------------------------------- preset values
+
+
+def params_from_values(values: dict, where: str) -> ResearchParams:
+    """ResearchParams from a preset's ``params`` table; missing keys take the defaults."""
+    reject_unknown(values, ResearchParams.CONTROLS, where)
+    return ResearchParams(**fields_from_values(ResearchParams.CONTROLS, values, where))
+
+
+def values_from_params(params: ResearchParams) -> dict:
+    return values_from_fields(ResearchParams.CONTROLS, params)
