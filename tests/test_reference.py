@@ -126,3 +126,30 @@ def test_blob_seen_by_an_oblique_camera_lands_where_the_contract_projects_it():
     col, row = project(point, origin, target, up, fov, width, height)
     assert centroid(alpha.sum(axis=0)) == pytest.approx(col, abs=0.5)
     assert centroid(alpha.sum(axis=1)) == pytest.approx(row, abs=0.5)
+
+
+def test_variant_choice_and_bad_settings_are_clear_errors():
+    from afhfit.errors import InputError
+    from afhfit.reference import select_variant
+
+    assert select_variant("scalar_rgb") == "scalar_rgb" and mi.variant() == "scalar_rgb"
+    with pytest.raises(InputError, match="not available"):
+        select_variant("no_such_variant")
+    scene = make_scene()
+    with pytest.raises(InputError, match="spp"):
+        mitsuba_scene_dict(scene, None, scene.lights[0], bsdf={}, spp=0, max_depth=8, seed=0, curves="x.txt")
+
+
+def test_relative_rmse_is_zero_for_equal_images_and_scale_free():
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.uniform(0.1, 1.0, (8, 8, 3)), np.ones((8, 8, 1))], axis=-1)
+    b = a.copy()
+    b[..., :3] *= 1.1
+    assert relative_rmse(a, a) == 0.0
+    scaled = a.copy()
+    scaled[..., :3] *= 3.0
+    scaled_b = b.copy()
+    scaled_b[..., :3] *= 3.0
+    assert relative_rmse(a, b) == pytest.approx(relative_rmse(scaled, scaled_b))
+    with pytest.raises(ValueError, match="alpha"):
+        relative_rmse(a * 0.0, b * 0.0)

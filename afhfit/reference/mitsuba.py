@@ -125,13 +125,14 @@ def mitsuba_scene_dict(
     width: int | None = None,
     height: int | None = None,
     curves: Path | str | None = None,
+    sampler: str = "independent",
 ) -> dict:
     """A Mitsuba 3 scene dictionary for ``scene``'s camera, ``groom`` and one directional ``light``.
 
     ``bsdf`` is a Mitsuba BSDF dictionary (``type`` defaults to ``"hair"``); ``width``/``height``
     override the camera's resolution (the field of view stays horizontal). ``curves`` is an
-    existing linearcurve file for ``groom``; by default one is written to a cache. A variant is
-    selected (:func:`select_variant`) if none is set yet.
+    existing linearcurve file for ``groom``; by default one is written to a cache. ``sampler`` is
+    a Mitsuba sampler plugin name. A variant is selected (:func:`select_variant`) if none is set.
     """
     import mitsuba as mi
 
@@ -155,7 +156,7 @@ def mitsuba_scene_dict(
             "to_world": to_world,
             "fov": float(camera.fov),
             "fov_axis": "x",
-            "sampler": {"type": "independent", "sample_count": int(spp), "seed": int(seed)},
+            "sampler": {"type": sampler, "sample_count": int(spp), "seed": int(seed)},
             "film": {
                 "type": "hdrfilm",
                 "width": width,
@@ -197,6 +198,7 @@ def render_reference(
     spp_per_pass: int = 64,
     variant: str | None = None,
     curves: Path | str | None = None,
+    sampler: str = "independent",
 ) -> np.ndarray:
     """Path-trace one light: linear RGBA float32 (H, W, 4), A = hair coverage (fraction of samples).
 
@@ -212,7 +214,7 @@ def render_reference(
     mi_scene = mi.load_dict(
         mitsuba_scene_dict(
             scene, groom, light, bsdf=bsdf, spp=spp, max_depth=max_depth, seed=seed,
-            width=width, height=height, curves=curves,
+            width=width, height=height, curves=curves, sampler=sampler,
         )
     )
     total = None

@@ -1,0 +1,292 @@
+"""Make the path-traced reference images: Mitsuba 3's ``hair`` BSDF (Chiang et al. 2016).
+
+    # one EXR per light of the scene file, plus settings.json and README.md beside them
+    python reference_images/make_references.py render configs/userstudy.toml --hair blond \\
+        --spp 1024 --max-depth 32 --seed 0 --out reference_images/userstudy --noise-light front
+
+    # the same images as 8-bit sRGB PNGs (alpha kept), to stand in for photographs
+    python reference_images/make_references.py photo reference_images/brown --out reference_images/photo
+
+The hair BSDF's parameters live here, not in the scene file (its keys are the afhfit ones).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, not installed
+
+from afhfit.errors import InputError  # noqa: E402
+from afhfit.groom import load_groom  # noqa: E402
+from afhfit.reference import BLOND_HAIR, BROWN_HAIR, relative_rmse, render_reference, select_variant  # noqa: E402
+from afhfit.reference.mitsuba import curve_file, groom_digest  # noqa: E402
+from afhfit.scene import load_scene  # noqa: E402
+
+HAIR = {"blond": BLOND_HAIR, "brown": BROWN_HAIR}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    render = commands.add_parser("render", help="path-trace every light of a scene file")
+    render.add_argument("scene", type=Path, help="scene file (TOML)")
+    render.add_argument("--hair", choices=sorted(HAIR), required=True, help="Mitsuba hair BSDF preset")
+    render.add_argument("--spp", type=int, default=1024, help="samples per pixel")
+    render.add_argument("--max-depth", type=int, default=32, help="longest path (Mitsuba max_depth)")
+    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--out", type=Path, required=True, help="folder for <light>.exr and settings")
+    render.add_argument("--lights", nargs="+", help="only these lights (default: all)")
+    render.add_argument("--width", type=int, help="override the camera's width (tests, previews)")
+    render.add_argument("--height", type=int, help="override the camera's height")
+    render.add_argument("--variant", help="Mitsuba variant (default: llvm_ad_rgb if it runs, else scalar_rgb)")
+    render.add_argument("--noise-light", help="render this light a second time (seed + 1) to measure the noise")
+
+    photo = commands.add_parser("photo", help="convert a folder of reference EXRs to 8-bit sRGB PNGs")
+    photo.add_argument("source", type=Path, help="folder holding <light>.exr")
+    photo.add_argument("--out", type=Path, required=True)
+    return parser.parse_args(argv)
+
+
+def write_image(path: Path, pixels: np.ndarray, spec: oiio.ImageSpec) -> None:
+    """Write with OpenImageIO to a temporary name beside ``path``, then rename: never half a file."""
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    out = oiio.ImageOutput.create(str(partial))
+    if out is None or not out.open(str(partial), spec):
+        raise OSError(f"{path}: cannot write ({oiio.geterror()})")
+    ok = out.write_image(pixels)
+    out.close()
+    if not ok:
+        partial.unlink(missing_ok=True)
+        raise OSError(f"{path}: cannot write ({oiio.geterror()})")
+    os.replace(partial, path)
+
+
+def write_exr(path: Path, rgba: np.ndarray) -> None:
+    """Linear RGBA as half-float EXR, ZIP compressed (A = coverage, RGB premultiplied as rendered)."""
+    height, width, _ = rgba.shape
+    spec = oiio.ImageSpec(width, height, 4, "half")
+    spec.channelnames = ("R", "G", "B", "A")
+    spec.alpha_channel = 3
+    spec.attribute("compression", "zip")
+    spec.attribute("oiio:ColorSpace", "lin_rec709")
+    write_image(path, np.ascontiguousarray(rgba, dtype=np.float32), spec)
+
+
+def read_rgba(path: Path) -> np.ndarray:
+    image = oiio.ImageBuf(str(path))
+    if image.has_error:
+        raise InputError(f"{path}: cannot read ({image.geterror()})")
+    pixels = image.get_pixels(oiio.FLOAT)
+    if pixels.shape[-1] != 4:
+        raise InputError(f"{path}: expected RGBA, got {pixels.shape[-1]} channels")
+    return pixels
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1), on values clipped to [0, 1]."""
+    x = np.clip(linear, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def write_srgb_png(path: Path, rgba: np.ndarray) -> None:
+    """8-bit sRGB PNG with straight (unassociated) alpha, as PNG defines it.
+
+    The render's RGB is premultiplied by coverage (hair over black); it is divided by alpha
+    before encoding so that a PNG reader's own alpha handling gives the rendered pixel back.
+    """
+    alpha = rgba[..., 3:4]
+    straight = np.where(alpha > 0, rgba[..., :3] / np.maximum(alpha, 1e-8), 0.0)
+    encoded = np.concatenate([srgb_encode(straight), np.clip(alpha, 0.0, 1.0)], axis=-1)
+    height, width, _ = rgba.shape
+    spec = oiio.ImageSpec(width, height, 4, "uint8")
+    spec.channelnames = ("R", "G", "B", "A")
+    spec.alpha_channel = 3
+    spec.attribute("oiio:ColorSpace", "sRGB")
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # the values above are already straight: write as is
+    write_image(path, np.round(encoded * 255.0).astype(np.uint8), spec)
+
+
+def hair_statistics(rgba: np.ndarray) -> dict:
+    """Exposure summary over the hair (alpha > 0.5): robust peak, median, coverage."""
+    hair = rgba[..., 3] > 0.5
+    if not hair.any():
+        return {"hair_pixels": 0}
+    brightest = rgba[hair, :3].max(axis=-1)
+    return {
+        "hair_pixels": int(hair.sum()),
+        "peak_p99": float(np.percentile(brightest, 99)),
+        "max": float(brightest.max()),
+        "median": float(np.median(brightest)),
+    }
+
+
+def block_mean(rgba: np.ndarray, size: int) -> np.ndarray:
+    """Average over ``size`` x ``size`` pixel blocks (a coarser pyramid level); edges cropped."""
+    height, width = (rgba.shape[0] // size) * size, (rgba.shape[1] // size) * size
+    blocks = rgba[:height, :width].reshape(height // size, size, width // size, size, -1)
+    return blocks.mean(axis=(1, 3))
+
+
+def noise_by_scale(first: np.ndarray, second: np.ndarray, sizes=(1, 2, 4, 8, 16)) -> dict:
+    """relative_rmse between two renders at several block sizes: the noise left at each scale."""
+    return {str(k): round(relative_rmse(block_mean(first, k), block_mean(second, k)), 5)
+            for k in sizes if min(first.shape[:2]) // k >= 4}
+
+
+def timed_render(scene, groom, light, settings: dict, seed: int, curves: Path):
+    """(image, wall seconds, CPU seconds of this process: every render thread)."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    image = render_reference(scene, groom, light, seed=seed, curves=curves, **settings)
+    return image, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def select_lights(scene, names: list[str] | None):
+    if not names:
+        return scene.lights
+    known = {light.name: light for light in scene.lights}
+    missing = [n for n in names if n not in known]
+    if missing:
+        raise InputError(f"{scene.path}: no light named {', '.join(missing)} (have: {', '.join(known)})")
+    return tuple(known[n] for n in names)
+
+
+def render_command(args: argparse.Namespace) -> dict:
+    import mitsuba as mi
+
+    scene = load_scene(args.scene)
+    lights = select_lights(scene, args.lights)
+    variant = select_variant(args.variant)
+    bsdf = {k: v for k, v in HAIR[args.hair].items() if k != "type"}
+    width, height = args.width or scene.camera.width, args.height or scene.camera.height
+    render_settings = {"bsdf": bsdf, "spp": args.spp, "max_depth": args.max_depth,
+                       "width": width, "height": height, "variant": variant}
+
+    start = time.perf_counter()
+    groom = load_groom(scene.groom)
+    curves = curve_file(groom)
+    groom_seconds = time.perf_counter() - start
+    print(f"groom: {groom.n_strands} strands, {groom.n_points} points ({groom_seconds:.1f} s)", flush=True)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "scene": os.path.relpath(scene.path.resolve(), args.out.resolve()),
+        "scene_name": scene.name,
+        "renderer": {"mitsuba": mi.__version__, "variant": variant, "integrator": "path",
+                     "sampler": "independent", "rfilter": "box", "hide_emitters": True},
+        "bsdf": {"type": "hair", **bsdf},
+        "hair": args.hair,
+        "spp": args.spp,
+        "max_depth": args.max_depth,
+        "seed": args.seed,
+        "width": width,
+        "height": height,
+        "file_format": "OpenEXR RGBA half float, ZIP; linear Rec.709; A = coverage; RGB premultiplied",
+        "groom": {"source": scene.groom.path, "strands": groom.n_strands, "points": groom.n_points,
+                  "digest": groom_digest(groom)},
+        "machine": {"cpu": _cpu_name(), "cores_visible": os.cpu_count(), "python": platform.python_version()},
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "lights": {},
+    }
+    images = {}
+    for light in lights:
+        image, wall, cpu = timed_render(scene, groom, light, render_settings, args.seed, curves)
+        write_exr(args.out / f"{light.name}.exr", image)
+        images[light.name] = image
+        settings["lights"][light.name] = {
+            "split": light.split,
+            "direction": [round(float(v), 6) for v in light.direction],
+            "irradiance": [float(v) for v in light.irradiance],
+            "seconds_wall": round(wall, 1),
+            "seconds_cpu": round(cpu, 1),
+            **hair_statistics(image),
+        }
+        print(f"{light.name}: {wall:.1f} s wall, {cpu:.1f} s CPU, {hair_statistics(image)}", flush=True)
+
+    if args.noise_light:
+        light = select_lights(scene, [args.noise_light])[0]
+        first = images.get(light.name)
+        if first is None:
+            first, *_ = timed_render(scene, groom, light, render_settings, args.seed, curves)
+        second, wall, cpu = timed_render(scene, groom, light, render_settings, args.seed + 1, curves)
+        between = relative_rmse(first, second)
+        settings["noise"] = {
+            "light": light.name,
+            "seeds": [args.seed, args.seed + 1],
+            "relative_rmse_between_renders": round(between, 5),
+            "relative_rmse_per_render": round(between / np.sqrt(2.0), 5),
+            "relative_rmse_between_by_block_size": noise_by_scale(first, second),
+            "definition": "RMSE of RGB over pixels with alpha > 0.5 in both, divided by their mean RGB",
+            "seconds_wall": round(wall, 1),
+        }
+        print(f"noise ({light.name}): relative RMSE between two seeds {between:.4f}", flush=True)
+
+    merge_settings(args.out / "settings.json", settings)
+    return settings
+
+
+def merge_settings(path: Path, settings: dict) -> None:
+    """Write settings.json; lights rendered in an earlier run (``--lights``) keep their entries."""
+    if path.exists():
+        old = json.loads(path.read_text())
+        settings["lights"] = {**old.get("lights", {}), **settings["lights"]}
+        if "noise" not in settings and "noise" in old:
+            settings["noise"] = old["noise"]
+    partial = path.with_suffix(".partial")
+    partial.write_text(json.dumps(settings, indent=2) + "\n")
+    os.replace(partial, path)
+
+
+def photo_command(args: argparse.Namespace) -> dict:
+    sources = sorted(args.source.glob("*.exr"))
+    if not sources:
+        raise InputError(f"{args.source}: no .exr files")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for source in sources:
+        write_srgb_png(args.out / f"{source.stem}.png", read_rgba(source))
+        print(f"{source.stem}.png", flush=True)
+    settings = {
+        "converted_from": os.path.relpath(args.source.resolve(), args.out.resolve()),
+        "file_format": "PNG 8-bit RGBA; sRGB transfer function; straight (unassociated) alpha = coverage",
+        "images": [f"{s.stem}.png" for s in sources],
+    }
+    (args.out / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
+    return settings
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        if args.command == "render":
+            render_command(args)
+        else:
+            photo_command(args)
+    except InputError as e:
+        print(f"make_references: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
