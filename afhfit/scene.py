@@ -199,12 +199,13 @@ def _camera(table, where: str) -> Camera:
         if key not in table:
             raise InputError(f"{where}: missing key '{key}'")
     origin, target, up = (_vector(table[k], f"{where}.{k}") for k in ("origin", "target", "up"))
-    if np.linalg.norm(target - origin) == 0:
+    view = target - origin
+    if np.linalg.norm(view) <= 1e-9 * max(1.0, np.linalg.norm(origin)):
         raise InputError(f"{where}: origin and target coincide")
-    if np.linalg.norm(np.cross(target - origin, up)) == 0:
-        raise InputError(f"{where}: up is parallel to the viewing direction")
+    if np.linalg.norm(np.cross(view, up)) <= 1e-6 * np.linalg.norm(view) * np.linalg.norm(up):
+        raise InputError(f"{where}: up is parallel to the viewing direction (or zero)")
     fov = table["fov"]
-    if not isinstance(fov, (int, float)) or not 0 < fov < 180:
+    if isinstance(fov, bool) or not isinstance(fov, (int, float)) or not 0 < fov < 180:
         raise InputError(f"{where}.fov: expected degrees in (0, 180), got {fov!r}")
     size = []
     for key in ("width", "height"):

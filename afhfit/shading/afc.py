@@ -289,10 +289,11 @@ def forward_scattering(c: LobeControls, lobes, theta_h, theta_d, variance_f):
     for k, name in enumerate(LOBES):
         if name not in lobes:
             continue
-        spread2 = width[k] ** 2 + variance_f  # (..., 3)
-        m_g = unit_height_gaussian(theta_h[..., None] - shift[k], jnp.sqrt(spread2)) * (width[k] / jnp.sqrt(spread2))
+        inverse_spread2 = 1.0 / (width[k] ** 2 + variance_f)  # (..., 3)
+        offset = theta_h[..., None] - shift[k]
+        m_g = jnp.exp(-0.5 * offset**2 * inverse_spread2) * (width[k] * jnp.sqrt(inverse_spread2))
         n_g = front_mass[k] / math.pi
-        total = total + color[k] * intensity[k] * n_g * m_g
+        total = total + (color[k] * (intensity[k] * n_g)) * m_g
     return total * inverse_cos2(theta_d)[..., None]
 
 
@@ -348,8 +349,7 @@ class AFCShader(AbstractShader):
     def multiple_scattering(self, params: AFCParams, geom: ShadingGeometry):
         """Dual Scattering on f'_s^norm with the F.S. and B.S. adjusts (5.2.3), per unit irradiance."""
         table, inverse_energy = self.multiple_scattering_table(params)
-        at = ds.lookup(table, geom.theta_i)
-        inverse_energy = ds.lookup(inverse_energy, geom.theta_i)
+        at, inverse_energy = ds.lookup((table, inverse_energy), geom.theta_i)
         path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
         theta_h, theta_d = half_angles(geom.theta_i, geom.theta_r)
 

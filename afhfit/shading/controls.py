@@ -40,8 +40,11 @@ class Control:
         return jnp.asarray(np.asarray(value, dtype=np.float64) * self.scale, dtype=jnp.float32)
 
     def to_preset(self, value):
+        """Preset units, rounded to float32's 7 significant digits so that 5 degrees, stored
+        as float32 radians, is written back as 5.0 rather than 4.99999985."""
         array = np.asarray(value, dtype=np.float64) / self.scale
-        return [float(v) for v in array] if self.size > 1 else float(array)
+        rounded = [float(f"{v:.7g}") for v in np.atleast_1d(array)]
+        return rounded if self.size > 1 else rounded[0]
 
     def check(self, value, where: str):
         """The value as a float or tuple, or an InputError naming ``where``."""

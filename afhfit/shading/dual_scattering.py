@@ -98,17 +98,28 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
     return DualScatteringTable(a_f, a_b, beta_f2, A_b, delta_b, sigma_b**2)
 
 
-def lookup(table: eqx.Module, theta_i) -> eqx.Module:
-    """Every (T, ...) field of ``table`` linearly interpolated at theta_i (shape S): fields (S, ...)."""
+def lookup(tables, theta_i):
+    """Every (T, ...) leaf of the pytree ``tables`` linearly interpolated at theta_i (shape S).
+
+    All leaves are packed side by side so that one gather serves them all: gathers dominate the
+    cost of the multiple scattering on a CPU.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tables)
+    columns = [leaf.reshape(TABLE_SIZE, -1) for leaf in leaves]
+    packed = jnp.concatenate(columns, axis=1)
+    rows = jnp.concatenate([packed[:-1], packed[1:] - packed[:-1]], axis=1)  # value and slope per cell
     position = (jnp.clip(theta_i, -math.pi / 2, math.pi / 2) + math.pi / 2) * ((TABLE_SIZE - 1) / math.pi)
-    lower = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, TABLE_SIZE - 2)
-    t = (position - lower)[..., None]
-
-    def interpolate(field):
-        w = t if field.ndim > 1 else t[..., 0]
-        return field[lower] * (1.0 - w) + field[lower + 1] * w
-
-    return jax.tree_util.tree_map(interpolate, table)
+    cell = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, TABLE_SIZE - 2)
+    t = (position - cell)[..., None]
+    gathered = rows.at[cell].get(mode="promise_in_bounds")
+    width = packed.shape[1]
+    values = gathered[..., :width] + gathered[..., width:] * t
+    out, start = [], 0
+    for leaf, column in zip(leaves, columns):
+        stop = start + column.shape[1]
+        out.append(values[..., start:stop].reshape(jnp.shape(theta_i) + leaf.shape[1:]))
+        start = stop
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 class PathToLight(eqx.Module):

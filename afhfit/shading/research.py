@@ -53,6 +53,7 @@ TILT_ROTATION = (2.0, -1.0, -4.0, 0.0)  # theta_i' = theta_i + k_p alpha (pbrt's
 H_NODES = 16  # Gauss-Legendre nodes over the fibre offset h in [-1, 1]
 _H, _H_WEIGHTS = np.polynomial.legendre.leggauss(H_NODES)
 SQRT_PI_OVER_8 = math.sqrt(math.pi / 8.0)
+RATIO_FLOOR = 1e-18  # of 1 - T f in attenuations (its square stays a normal float32)
 
 # Blond hair: eumelanin 0.3, pheomelanin 0.1 through the pigment formula of MODEL-NOTES.md.
 EUMELANIN_SIGMA_A = (0.419, 0.697, 1.37)
@@ -172,12 +173,14 @@ def attenuations(f, one_minus_f, T, one_minus_T):
     Chiang et al. eq. 6), and absorbed = 1 - sum_p A_p = (1 - f)(1 - T) / (1 - T f). With
     r = (1 - f) / (1 - T f), 1 - T f = (1 - T) + T (1 - f), both exactly: no cancellation as
     absorption vanishes (r -> 1) and no 0/0 at f = 1, T = 1 (r = 1 there, its limit along T = 1).
-    Returns A (..., H, P, 3) and absorbed (..., H, 3).
+    Below RATIO_FLOOR (only reached with f = 1 at exact grazing and almost no absorption, where r
+    multiplies a vanishing 1 - f or 1 - T) r is also set to 1, so that the gradient of g / d never
+    squares a denormal d. Returns A (..., H, P, 3) and absorbed (..., H, 3).
     """
     f, g = f[..., None], one_minus_f[..., None]
     denominator = one_minus_T + T * g
-    safe = jnp.where(denominator > 0, denominator, 1.0)
-    r = jnp.where(denominator > 0, g / safe, 1.0)
+    ok = denominator > RATIO_FLOOR
+    r = jnp.where(ok, g / jnp.where(ok, denominator, 1.0), 1.0)
     a_0 = jnp.broadcast_to(f, T.shape)
     a_1 = g**2 * T
     a_2 = a_1 * T * f
