@@ -214,9 +214,13 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
     return (local + scattered) * math.cos(theta_i)
 
 
+RAZOR_THIN = dict(r_width=0.5, tt_width=0.5, trt_width=0.5, tt_azimuthal_width=0.5, glint_width=0.5, glint_intensity=1.0)
+
+
+@pytest.mark.parametrize("lobes", [dict(glint_intensity=1.0, glint_width=10.0), RAZOR_THIN], ids=["default", "razor-thin"])
 @pytest.mark.parametrize("n", [0.0, 0.5, 3.0, 40.0])
-def test_default_adjusts_give_plain_dual_scattering(n):
-    p = params(glint_intensity=1.0, glint_width=10.0)
+def test_default_adjusts_give_plain_dual_scattering(n, lobes):
+    p = params(**lobes)
     shader = afc.AFCShader()
     cases = [(-30 * DEG, 20 * DEG, 0.4), (0.0, -10 * DEG, 3.0), (44 * DEG, -50 * DEG, 1.7)]  # theta_i on the table grid
     with jax.enable_x64(True):
