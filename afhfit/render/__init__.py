@@ -1,0 +1,33 @@
+"""The differentiable renderer of a hair shader over a groom.
+
+prepare_scene (once per scene, cached): visibility and coverage of sub-pixel fibres as weighted
+fragments, hair counts toward each light, shading angles. render_linear (per iteration, traced):
+shade the fragments and sum them into images.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+
+from .prepare import PreparedScene, prepare_scene
+from .shade import render_linear
+
+__all__ = ["PreparedScene", "prepare_scene", "render", "render_linear"]
+
+_render_jit = eqx.filter_jit(render_linear)
+
+
+def render(scene, preset: dict, light_names=None) -> dict[str, np.ndarray]:
+    """Render ``preset`` (a preset dict, CONTRACT.md "Preset file") under the scene's lights.
+
+    Returns {light name: float32 (H, W, 4)}: linear RGB and A = hair coverage.
+    """
+    from ..shading import shader_and_params
+
+    shader, params = shader_and_params(preset)
+    prepared = prepare_scene(scene, light_names=light_names)
+    images = np.asarray(_render_jit(shader, params, prepared))
+    alpha = np.asarray(prepared.alpha)[..., None]
+    return {name: np.concatenate([images[k], alpha], axis=-1).astype(np.float32)
+            for k, name in enumerate(prepared.light_names)}

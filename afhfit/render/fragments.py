@@ -1,0 +1,457 @@
+"""Visibility of sub-pixel fibres: rasterise, composite front to back, merge into weighted fragments.
+
+Every polyline segment is drawn as the ribbon of its silhouette (the fibre's projected width
+across its projected axis). On a grid of ``antialias`` x ``antialias`` cells per pixel a fibre
+covers a cell by
+
+    alpha = min(1, projected area of the fibre inside the cell / cell area),
+
+the fibres in one cell are composited front to back by depth,
+
+    weight_k = alpha_k * prod_{j<k} (1 - alpha_j),
+
+and a fragment is one strand in one pixel: its weight is the mean of its cells' weights, its
+position, tangent and diameter their weighted means. A pixel's alpha (coverage) is the sum of its
+fragments' weights. Fragments lighter than ``min_weight`` are dropped and accounted for in the
+stats.
+
+A segment's area is deposited in pieces at most ``PIECE_LENGTH`` cells long (and as wide), each
+into the cell holding its centre, so a fibre's coverage adds up to its projected area.
+
+Dense hair hides most of itself. Segments are rasterised front to back in chunks; before a chunk,
+the transmittance of every cell through the fibres entirely in front of the chunk is known, and
+pieces (and whole segments, through a dilated maximum) that can only land where it is below
+``NEGLIGIBLE * min_weight`` are culled. Their weight, at most area * transmittance, is summed into
+an upper bound reported with the stats; the visible result is the same.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from ..errors import InputError
+from ..groom.strands import Groom
+from ..scene import Camera
+from .camera import NEAR_CLIP, focal_length, to_camera_space
+
+PIECE_LENGTH = 1.0  # cells: a piece's coverage lands in the one cell holding its centre
+PIECES_PER_CHUNK = 1_000_000  # pieces rasterised at once: the occlusion buffer is updated between chunks
+OPAQUE = 1.0 - 1e-9  # alpha clamp so that log(1 - alpha) stays finite
+NEGLIGIBLE = 1e-2  # cell weights below this times min_weight (per pixel) are dropped before merging
+CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment-level occlusion test
+
+
+@dataclass(frozen=True)
+class Fragments:
+    """Weighted fragments of a view and its coverage; arrays of length F unless noted."""
+
+    pixel: np.ndarray  # int32, row * width + col
+    weight: np.ndarray  # float32, compositing weight (fraction of the pixel)
+    tangent: np.ndarray  # (F, 3) float32, unit, world, root to tip
+    position: np.ndarray  # (F, 3) float32, world, on the fibre axis
+    diameter: np.ndarray  # float32, scene units
+    strand_id: np.ndarray  # int32
+    alpha: np.ndarray  # (H, W) float32, coverage before dropping light fragments
+    stats: dict
+
+
+def _take(record, which):
+    """The same dataclass with every array field indexed by ``which``."""
+    return type(record)(**{f.name: getattr(record, f.name)[which] for f in fields(record)})
+
+
+@dataclass(frozen=True)
+class Strips:
+    """Straight ribbons on the film in cell units: one per segment, or per lane of a wide one.
+
+    Arrays are (G,) except ``ends``: (8, G) float32 rows x, y, dx, dy (start, start -> end),
+    width at start, width at end, 1/z at start, 1/z at end (1/z varies linearly on the film).
+    """
+
+    ends: np.ndarray
+    strand: np.ndarray  # int32
+    segment: np.ndarray  # int32, index into Groom.segments()
+
+    @property
+    def length(self) -> np.ndarray:
+        return np.hypot(self.ends[2], self.ends[3])
+
+    @property
+    def nearest_depth(self) -> np.ndarray:
+        return 1.0 / np.maximum(self.ends[6], self.ends[7])
+
+    def pieces_along(self) -> np.ndarray:
+        return np.maximum(1, np.ceil(self.length / PIECE_LENGTH)).astype(np.int64)
+
+    def area(self) -> np.ndarray:
+        """Cells covered: mean width times length."""
+        return 0.5 * (self.ends[4] + self.ends[5]) * self.length
+
+    def box(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Film bounding box (x_lo, y_lo, x_hi, y_hi) of the strip, its width included."""
+        x, y, dx, dy, w0, w1 = self.ends[:6]
+        margin = 0.5 * np.maximum(w0, w1)
+        return (np.minimum(x, x + dx) - margin, np.minimum(y, y + dy) - margin,
+                np.maximum(x, x + dx) + margin, np.maximum(y, y + dy) + margin)
+
+    def take(self, which) -> Strips:
+        return Strips(self.ends[:, which], self.strand[which], self.segment[which])
+
+
+def silhouette_width(q: np.ndarray, axis: np.ndarray, diameter: np.ndarray, focal: float) -> np.ndarray:
+    """Projected width (pixels of focal length ``focal``) of a fibre at camera-space point ``q``.
+
+    The silhouette is offset by ``b = unit(axis x q)`` (perpendicular to the axis and the view
+    ray). With J the Jacobian of the film position, J v = -(f/z) P v, P v = v_xy - q_xy v_z / z,
+    the width across the projected axis is d |J axis x J b| / |J axis|, and since the projected
+    area of a parallelogram (a, b) at q is f^2 |q . (a x b)| / z^3 this reduces to
+
+        width = d f |axis x q| / (z^2 |P axis|)        (= d f / z on the optical axis).
+    """
+    l, u, z = q.T
+    al, au, az = axis.T
+    cross_norm = np.sqrt((au * z - az * u) ** 2 + (az * l - al * z) ** 2 + (al * u - au * l) ** 2)
+    projected = np.hypot(al - l * az / z, au - u * az / z)
+    return diameter * focal * cross_norm / (z * z * np.maximum(projected, 1e-300))
+
+
+def film_strips(camera: Camera, groom: Groom, antialias: int) -> Strips:
+    """The groom's segments as strips in cell units, those in front of the camera and on the film."""
+    p0, p1, d0, d1, strand = groom.segments()
+    q0, q1 = to_camera_space(camera, p0), to_camera_space(camera, p1)
+    index = np.flatnonzero((q0[:, 2] > NEAR_CLIP) & (q1[:, 2] > NEAR_CLIP))
+    q0, q1 = q0[index], q1[index]
+    focal = focal_length(camera) * antialias
+    x0 = camera.width * antialias / 2.0 - focal * q0[:, 0] / q0[:, 2]
+    y0 = camera.height * antialias / 2.0 - focal * q0[:, 1] / q0[:, 2]
+    x1 = camera.width * antialias / 2.0 - focal * q1[:, 0] / q1[:, 2]
+    y1 = camera.height * antialias / 2.0 - focal * q1[:, 1] / q1[:, 2]
+    axis = q1 - q0
+    ends = np.stack([
+        x0, y0, x1 - x0, y1 - y0,
+        silhouette_width(q0, axis, d0[index], focal), silhouette_width(q1, axis, d1[index], focal),
+        1.0 / q0[:, 2], 1.0 / q1[:, 2],
+    ]).astype(np.float32)
+    strips = Strips(ends, strand[index], index.astype(np.int32))
+    x_lo, y_lo, x_hi, y_hi = strips.box()
+    on_film = (x_hi >= 0) & (y_hi >= 0) & (x_lo <= camera.width * antialias) & (y_lo <= camera.height * antialias)
+    return split_into_lanes(strips.take(np.flatnonzero(on_film)))
+
+
+def split_into_lanes(strips: Strips) -> Strips:
+    """Split strips wider than PIECE_LENGTH into parallel lanes of equal width.
+
+    Lane j of n is offset by o_j = (j + 1/2)/n - 1/2 of the local width along the unit normal
+    (-dy, dx)/length, and is 1/n as wide; its ends are offset by o_j w0 and o_j w1.
+    """
+    lanes = np.maximum(1, np.ceil(np.maximum(strips.ends[4], strips.ends[5]) / PIECE_LENGTH)).astype(np.int64)
+    if np.all(lanes == 1):
+        return strips
+    wide = strips.take(np.repeat(np.arange(len(lanes)), lanes))
+    n = np.repeat(lanes, lanes).astype(np.float32)
+    j = np.arange(len(n)) - np.repeat(np.cumsum(lanes) - lanes, lanes)
+    offset = (j + 0.5) / n - 0.5
+    x, y, dx, dy, w0, w1, iz0, iz1 = wide.ends
+    length = np.maximum(np.hypot(dx, dy), 1e-12)
+    nx, ny = np.where(length > 1e-6, -dy / length, 1.0), np.where(length > 1e-6, dx / length, 0.0)
+    ends = np.stack([
+        x + offset * w0 * nx, y + offset * w0 * ny,
+        dx + offset * (w1 - w0) * nx, dy + offset * (w1 - w0) * ny,
+        w0 / n, w1 / n, iz0, iz1,
+    ]).astype(np.float32)
+    return Strips(ends, wide.strand, wide.segment)
+
+
+@dataclass(frozen=True)
+class CellEntries:
+    """One strand's coverage of one cell (consecutive pieces in the same cell merged)."""
+
+    cell: np.ndarray  # int64, (row * width + col) * aa^2 + sub_row * aa + sub_col
+    depth: np.ndarray  # float32
+    area: np.ndarray  # float32, cells
+    strand: np.ndarray  # int32
+    segment: np.ndarray  # int32, index into Groom.segments()
+    t: np.ndarray  # float32, position along that segment, 0 at its start
+
+
+@dataclass(frozen=True)
+class Film:
+    """The cell grid: ``antialias`` x ``antialias`` cells per pixel, numbered pixel by pixel."""
+
+    width: int
+    height: int
+    aa: int
+
+    @property
+    def n_cells(self) -> int:
+        return self.width * self.height * self.aa * self.aa
+
+    def cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cell index of film positions in cell units, and whether they are on the film."""
+        col, row = np.floor(x), np.floor(y)
+        pixel_col, pixel_row = np.floor(col / self.aa), np.floor(row / self.aa)
+        inside = (pixel_col >= 0) & (pixel_col < self.width) & (pixel_row >= 0) & (pixel_row < self.height)
+        sub = ((row - pixel_row * self.aa) * self.aa + (col - pixel_col * self.aa)).astype(np.int64)
+        pixel = np.where(inside, pixel_row * self.width + pixel_col, 0).astype(np.int64)
+        return np.where(inside, pixel * (self.aa * self.aa) + sub, 0), inside
+
+
+def rasterise_strips(strips: Strips, film: Film, log_t_front: np.ndarray, log_cull: float):
+    """Cut the strips into pieces, cull occluded ones, merge runs into cell entries.
+
+    Piece k of n sits at film parameter tau = (k + 1/2)/n; as 1/z is linear on the film, its
+    depth is 1/(1/z(tau)) and its parameter along the 3D segment ``t = tau (1/z1) / (1/z(tau))``.
+    Returns the entries and the culled weight bound (sum of area * transmittance, cells).
+    """
+    along = strips.pieces_along()
+    source = np.repeat(np.arange(len(along), dtype=np.int32), along)
+    per_piece = np.repeat(np.vstack([strips.ends, (1.0 / along)[None].astype(np.float32)]), along, axis=1)
+    x, y, dx, dy, w0, w1, iz0, iz1, step = per_piece
+    first = np.repeat((np.cumsum(along) - along).astype(np.int32), along)
+    tau = (np.arange(len(source), dtype=np.int32) - first + np.float32(0.5)) * step
+    cell, inside = film.cells(x + tau * dx, y + tau * dy)
+    area = (w0 + tau * (w1 - w0)) * np.hypot(dx, dy) * step
+    log_t = log_t_front[cell]
+    visible = inside & (log_t >= log_cull)
+    culled = float(np.sum(area[inside & ~visible] * np.exp(log_t[inside & ~visible]), dtype=np.float64))
+    keep = np.flatnonzero(visible)
+    cell, source, area, tau = cell[keep], source[keep], area[keep], tau[keep]
+    starts = _run_starts(cell, source)
+    middle = (starts + np.append(starts[1:], len(cell))) // 2
+    s, tau_mid = source[middle], tau[middle]
+    inv_depth = strips.ends[6, s] + tau_mid * (strips.ends[7, s] - strips.ends[6, s])
+    entries = CellEntries(
+        cell=cell[starts], depth=(1.0 / inv_depth).astype(np.float32),
+        area=np.add.reduceat(area, starts) if len(starts) else area[:0],
+        strand=strips.strand[s], segment=strips.segment[s],
+        t=(tau_mid * strips.ends[7, s] / inv_depth).astype(np.float32),
+    )
+    return entries, culled
+
+
+def _run_starts(*keys: np.ndarray) -> np.ndarray:
+    """Indices where any of the equally long ``keys`` changes from the previous element (0 included)."""
+    n = len(keys[0])
+    changed = np.zeros(n, bool)
+    if n:
+        changed[0] = True
+    for key in keys:
+        changed[1:] |= key[1:] != key[:-1]
+    return np.flatnonzero(changed)
+
+
+class OcclusionBuffer:
+    """Per-cell log transmittance through the entries committed so far (order does not matter).
+
+    ``commit(depth)`` adds every stored entry nearer than ``depth``; since a strand's entries in a
+    cell count separately here (1 - a - b <= (1 - a)(1 - b)), the transmittance is never
+    underestimated, so culling on it is safe.
+    """
+
+    def __init__(self, film: Film):
+        self.film = film
+        self.log_t = np.zeros(film.n_cells, np.float64)
+        self.chunks: list[CellEntries] = []
+        self.committed_to = -np.inf
+
+    def add(self, entries: CellEntries) -> None:
+        self.chunks.append(entries)
+
+    def commit(self, depth: float) -> None:
+        for entries in self.chunks:
+            new = (entries.depth < depth) & (entries.depth >= self.committed_to)
+            alpha = np.minimum(entries.area[new], OPAQUE)
+            self.log_t += np.bincount(entries.cell[new], np.log1p(-alpha.astype(np.float64)), self.film.n_cells)
+        self.committed_to = depth
+
+    def pixel_maximum(self) -> np.ndarray:
+        """Per pixel, the largest log transmittance of its cells, (H, W)."""
+        film = self.film
+        return self.log_t.reshape(film.height, film.width, film.aa * film.aa).max(axis=2)
+
+
+def max_filter(image: np.ndarray, radius: int) -> np.ndarray:
+    """Maximum over the (2 radius + 1)^2 window around each element of a 2D array (the window is
+    cut off at the edges)."""
+    low = np.iinfo(image.dtype).min if np.issubdtype(image.dtype, np.integer) else -np.inf
+    for axis in (0, 1):
+        size = image.shape[axis]
+        padded = np.pad(image, [(radius, radius) if a == axis else (0, 0) for a in (0, 1)], constant_values=low)
+        image = np.max([np.take(padded, np.arange(k, k + size), axis=axis) for k in range(2 * radius + 1)], axis=0)
+    return image
+
+
+def occluded_strips(strips: Strips, buffer: OcclusionBuffer, log_cull: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which strips lie, whole, where the transmittance in front is below the culling threshold.
+
+    Points every ``2 r`` pixels along a strip (ends included) are within ``r`` pixels of every
+    point of its centre line, where its pieces land; the transmittance dilated by ``r`` pixels at
+    those points bounds it under the whole strip. Returns the mask and that bound (log).
+    """
+    radius = CULL_RADIUS
+    dilated = max_filter(buffer.pixel_maximum(), radius)
+    film = buffer.film
+    x, y, dx, dy = strips.ends[:4]
+    spacing = 2.0 * radius * film.aa
+    n = (np.ceil(strips.length / spacing) + 1).astype(np.int64)
+    source = np.repeat(np.arange(len(n)), n)
+    first = np.repeat(np.cumsum(n) - n, n)
+    tau = (np.arange(len(source)) - first) / np.repeat(n - 1, n).astype(np.float32)
+    col = np.clip(np.floor((x[source] + tau * dx[source]) / film.aa), 0, film.width - 1).astype(np.int64)
+    row = np.clip(np.floor((y[source] + tau * dy[source]) / film.aa), 0, film.height - 1).astype(np.int64)
+    bound = np.maximum.reduceat(dilated[row, col], np.cumsum(n) - n) if len(n) else np.zeros(0)
+    return bound < log_cull, bound
+
+
+def sort_order(key: np.ndarray, key_bound: int) -> np.ndarray:
+    """``argsort(key)`` for non-negative int64 keys below ``key_bound``, ties in index order.
+
+    The index is packed into the low bits so that a plain value sort (much faster than argsort)
+    does the work whenever key and index fit in 63 bits together.
+    """
+    index_bits = max(1, int(len(key) - 1).bit_length())
+    if int(key_bound - 1).bit_length() + index_bits <= 63:
+        packed = np.sort((key << index_bits) | np.arange(len(key), dtype=np.int64))
+        return packed & ((1 << index_bits) - 1)
+    return np.argsort(key, kind="stable")
+
+
+def depth_order(entries: CellEntries, n_cells: int) -> np.ndarray:
+    """The order of entries by cell, then depth (quantised to the bits the sort key has left)."""
+    n = len(entries.cell)
+    depth_bits = min(30, 62 - int(n_cells - 1).bit_length() - max(1, int(n - 1).bit_length()))
+    if depth_bits < 8:
+        raise InputError(f"too many fibre-cell entries ({n}) for a film of {n_cells} cells")
+    lo, hi = float(entries.depth.min()), float(entries.depth.max())
+    scale = ((1 << depth_bits) - 1) / max(hi - lo, 1e-30)
+    quantised = ((entries.depth.astype(np.float64) - lo) * scale).astype(np.int64)
+    return sort_order((entries.cell << depth_bits) | quantised, n_cells << depth_bits)
+
+
+def composite(cell: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Front-to-back weights within each cell: ``alpha_k prod_{j<k} (1 - alpha_j)``.
+
+    Entries must be sorted by cell, then depth. The product is a cumulative sum of log(1 - alpha)
+    from which each cell's sum before its first entry is subtracted.
+    """
+    log_t = np.log1p(-np.minimum(alpha.astype(np.float64), OPAQUE))
+    before = np.cumsum(log_t) - log_t
+    starts = _run_starts(cell)
+    return alpha * np.exp(before - np.repeat(before[starts], np.diff(np.append(starts, len(cell)))))
+
+
+def merge_runs(entries: CellEntries, starts: np.ndarray) -> CellEntries:
+    """Merge runs of entries (given by their ``starts``) into one: areas add, depth area-weighted."""
+    area = np.add.reduceat(entries.area.astype(np.float64), starts)
+    depth = np.add.reduceat(entries.area.astype(np.float64) * entries.depth, starts)
+    return CellEntries(
+        cell=entries.cell[starts],
+        depth=np.where(area > 0, depth / np.maximum(area, 1e-300), entries.depth[starts]).astype(np.float32),
+        area=area.astype(np.float32), strand=entries.strand[starts],
+        segment=entries.segment[starts], t=entries.t[starts],
+    )
+
+
+def merge_per_strand(pixel: np.ndarray, weight: np.ndarray, entries: CellEntries, n_strands: int,
+                     world: tuple) -> dict:
+    """One fragment per (pixel, strand): weights add; position, tangent, diameter weight-averaged."""
+    p0, p1, d0, d1 = world
+    order = sort_order(pixel * n_strands + entries.strand, (int(pixel.max(initial=0)) + 1) * n_strands)
+    pixel, weight = pixel[order], weight[order]
+    seg, t, strand = entries.segment[order], entries.t[order][:, None], entries.strand[order]
+    axis = p1[seg] - p0[seg]
+    tangent = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-30)
+    starts = _run_starts(pixel, strand)
+    total = np.add.reduceat(weight, starts) if len(starts) else weight[:0]
+    share = (weight / np.repeat(total, np.diff(np.append(starts, len(weight)))))[:, None]
+    mean_tangent = _sum_runs(share * tangent, starts)
+    norm = np.linalg.norm(mean_tangent, axis=1, keepdims=True)
+    # a strand folding back inside one pixel: keep a real tangent rather than a near-zero mean
+    mean_tangent = np.where(norm > 1e-3, mean_tangent / np.maximum(norm, 1e-30), tangent[starts])
+    return {
+        "pixel": pixel[starts].astype(np.int32),
+        "weight": total.astype(np.float32),
+        "tangent": mean_tangent.astype(np.float32),
+        "position": _sum_runs(share * (p0[seg] + t * axis), starts).astype(np.float32),
+        "diameter": _sum_runs(share[:, 0] * (d0[seg] + t[:, 0] * (d1[seg] - d0[seg])), starts).astype(np.float32),
+        "strand_id": strand[starts].astype(np.int32),
+    }
+
+
+def _sum_runs(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    return np.add.reduceat(values, starts, axis=0) if len(starts) else values[:0]
+
+
+def concatenate_entries(chunks: list[CellEntries]) -> CellEntries:
+    return CellEntries(**{f.name: np.concatenate([getattr(c, f.name) for c in chunks]) for f in fields(CellEntries)})
+
+
+def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None):
+    """Rasterise the strips front to back in chunks, culling what the chunks before hide.
+
+    Returns all unculled cell entries and the culled weight bound (in pixels).
+    """
+    order = np.argsort(strips.nearest_depth, kind="stable")
+    strips = strips.take(order)
+    along = strips.pieces_along()
+    chunk_of = (np.cumsum(along) - along) // PIECES_PER_CHUNK
+    bounds = np.append(np.flatnonzero(np.diff(chunk_of)) + 1, len(along))
+    buffer = OcclusionBuffer(film)
+    log_cull = float(np.log(NEGLIGIBLE * min_weight * film.aa * film.aa))
+    culled = 0.0
+    start = 0
+    for k, end in enumerate(bounds):
+        chunk = strips.take(slice(start, end))
+        buffer.commit(float(chunk.nearest_depth[0]) if end > start else np.inf)
+        hidden, log_t = occluded_strips(chunk, buffer, log_cull)
+        culled += float(np.sum(chunk.area()[hidden] * np.exp(log_t[hidden]), dtype=np.float64))
+        entries, culled_pieces = rasterise_strips(chunk.take(np.flatnonzero(~hidden)), film, buffer.log_t, log_cull)
+        buffer.add(entries)
+        culled += culled_pieces
+        start = end
+        if progress is not None:
+            progress((k + 1) / len(bounds))
+    return concatenate_entries(buffer.chunks), culled / (film.aa * film.aa)
+
+
+def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, progress=None) -> Fragments:
+    """The weighted fragments of ``groom`` seen by ``camera`` (module docstring for the maths).
+
+    ``progress(done_fraction)`` is called after each chunk of segments.
+    """
+    if not 1 <= antialias <= 8:
+        raise InputError(f"antialias must be in 1..8, got {antialias}")
+    film = Film(camera.width, camera.height, antialias)
+    strips = film_strips(camera, groom, antialias)
+    entries, culled = visible_entries(strips, film, min_weight, progress)
+    n_entries = len(entries.cell)
+    if n_entries:
+        entries = _take(entries, depth_order(entries, film.n_cells))
+    # a strand's pieces in one cell, now adjacent in depth, cover it together (no self-occlusion)
+    entries = merge_runs(entries, _run_starts(entries.cell, entries.strand)) if n_entries else entries
+    weight = composite(entries.cell, np.minimum(entries.area, 1.0)) / (antialias * antialias)
+    pixel = entries.cell // (antialias * antialias)
+    alpha = np.bincount(pixel, weights=weight, minlength=camera.width * camera.height)
+    kept = weight >= NEGLIGIBLE * min_weight
+    world = tuple(np.asarray(a, np.float32) for a in groom.segments()[:4])
+    merged = merge_per_strand(pixel[kept], weight[kept], _take(entries, np.flatnonzero(kept)), groom.n_strands, world)
+    light = merged["weight"] < min_weight
+    total = float(alpha.sum())
+    dropped = float(merged["weight"][light].sum(dtype=np.float64)) + float(weight[~kept].sum())
+    covered = int(np.count_nonzero(alpha > 0))
+    fragments = {key: value[~light] for key, value in merged.items()}
+    stats = {
+        "strips": len(strips.strand),
+        "cell_entries": n_entries,
+        "fragments": int(len(fragments["weight"])),
+        "dropped_fragments": int(np.count_nonzero(light)),
+        "negligible_cell_entries": int(np.count_nonzero(~kept)),
+        "dropped_weight": dropped,
+        "culled_weight_bound": culled,
+        "dropped_weight_fraction": (dropped + culled) / total if total > 0 else 0.0,
+        "covered_pixels": covered,
+        "fragments_per_covered_pixel": len(fragments["weight"]) / covered if covered else 0.0,
+    }
+    return Fragments(alpha=alpha.reshape(camera.height, camera.width).astype(np.float32), stats=stats, **fragments)

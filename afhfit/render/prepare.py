@@ -1,0 +1,278 @@
+"""Everything about a scene that does not depend on the shading controls, computed once and cached.
+
+prepare_scene: groom -> fragments (visibility and coverage, fragments.py) -> per light the fibres
+between each fragment and the light (shadows.py) -> shading angles (geometry.py), placed on the
+local JAX devices with the fragment axis sharded. The fragments and each light's hair counts are
+cached on disk (npz under $AFHFIT_CACHE, default ~/.cache/afhfit), keyed by everything they
+depend on: camera, groom (settings and file, or the arrays themselves), render settings, the
+light's direction and the source of the modules that compute them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ..errors import InputError
+from ..groom.strands import Groom
+from ..scene import Light, Scene
+from ..shading.base import ShadingGeometry
+from . import camera as camera_module
+from . import fragments as fragments_module
+from . import shadows as shadows_module
+from .camera import direction_to_camera
+from .fragments import Fragments, rasterise
+from .geometry import shading_geometry
+from .shadows import hair_counts
+
+FRAGMENT_AXIS = "fragments"
+PROGRESS_SEGMENTS = 200_000  # grooms of at least this many points report each step on stderr
+FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "alpha")
+
+
+class PreparedScene(eqx.Module):
+    """A scene ready to shade: F weighted fragments (padded to a multiple of the local device
+    count with zero-weight ones) and their geometry under each of L lights.
+
+    ``pixel`` is sorted ascending (row * width + col); ``geometry`` holds (F, L) arrays (theta_r
+    and strand_random (F, 1)); ``irradiance`` is (L, 3); ``alpha`` (H, W) is the hair coverage.
+    """
+
+    pixel: jax.Array
+    weight: jax.Array
+    geometry: ShadingGeometry
+    irradiance: jax.Array
+    alpha: jax.Array
+    light_names: tuple[str, ...] = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+    background: tuple[float, float, float] = eqx.field(static=True)
+    stats_items: tuple[tuple[str, float], ...] = eqx.field(static=True)
+
+    @property
+    def stats(self) -> dict:
+        """Fragment counts, dropped weight, timings (see fragments.rasterise and prepare_scene)."""
+        return dict(self.stats_items)
+
+
+def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) -> PreparedScene:
+    """Prepare ``scene`` for rendering the lights named in ``light_names`` (default: all).
+
+    ``groom`` overrides loading ``scene.groom``. Cached on disk unless ``scene.render.cache`` is
+    False.
+    """
+    lights = select_lights(scene, light_names)
+    settings = scene.render
+    cache = Cache(cache_directory()) if settings.cache else None
+    loaded = GroomSource(scene, groom)
+    key = scene_key(scene, loaded)
+    timings = {}
+
+    start = time.perf_counter()
+    frags = cache.load_fragments(key) if cache else None
+    if frags is None:
+        g = loaded.groom()
+        with progress(f"visibility of {g.n_strands} strands at {scene.camera.width}x{scene.camera.height}", is_big(g)):
+            frags = rasterise(scene.camera, g, settings.antialias, settings.min_weight)
+        if cache:
+            cache.save_fragments(key, frags)
+    timings["fragments_s"] = time.perf_counter() - start
+
+    counts = []
+    for light in lights:
+        start = time.perf_counter()
+        light_key = _digest(key, light.direction.astype(np.float64).tobytes())
+        count = cache.load_counts(light_key) if cache else None
+        if count is None:
+            g = loaded.groom()
+            with progress(f"hairs between {len(frags.weight)} fragments and light '{light.name}'", is_big(g)):
+                count = hair_counts(g, light.direction, settings.shadow_resolution,
+                                    frags.position, frags.tangent, frags.diameter)
+            if cache:
+                cache.save_counts(light_key, count)
+        counts.append(count)
+        timings[f"shadows_s[{light.name}]"] = time.perf_counter() - start
+
+    to_lights = -np.stack([light.direction for light in lights])
+    geometry = shading_geometry(frags.tangent, direction_to_camera(scene.camera, frags.position), to_lights,
+                                np.stack(counts, axis=1) if counts else np.zeros((len(frags.weight), 0)),
+                                frags.strand_id)
+    return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
+
+
+def select_lights(scene: Scene, light_names) -> tuple[Light, ...]:
+    """The scene's lights named in ``light_names`` (in that order), or all of them."""
+    if light_names is None:
+        return scene.lights
+    by_name = {light.name: light for light in scene.lights}
+    names = list(light_names)
+    if not names:
+        raise InputError("no lights asked for: give at least one light name")
+    for name in names:
+        if name not in by_name:
+            raise InputError(f"unknown light '{name}' (the scene has: {', '.join(by_name)})")
+    return tuple(by_name[name] for name in names)
+
+
+def place_on_devices(frags: Fragments, geometry: ShadingGeometry, lights, scene: Scene, stats: dict) -> PreparedScene:
+    """Pad the fragment axis to a multiple of the local device count and shard it over them.
+
+    Padding fragments have weight 0 and the last fragment's pixel (``pixel`` stays sorted).
+    """
+    devices = jax.local_devices()
+    count = len(frags.weight)
+    padded = max(1, -(-count // len(devices))) * len(devices)
+    last_pixel = int(frags.pixel[-1]) if count else 0
+
+    def per_fragment(array, fill=0):
+        array = np.asarray(array)
+        widths = [(0, padded - count)] + [(0, 0)] * (array.ndim - 1)
+        array = np.pad(array, widths, constant_values=fill)
+        if len(devices) > 1:
+            return jax.device_put(array, NamedSharding(Mesh(devices, (FRAGMENT_AXIS,)), PartitionSpec(FRAGMENT_AXIS)))
+        return jnp.asarray(array)
+
+    return PreparedScene(
+        pixel=per_fragment(frags.pixel.astype(np.int32), last_pixel),
+        weight=per_fragment(frags.weight.astype(np.float32)),
+        geometry=jax.tree.map(per_fragment, geometry),
+        irradiance=jnp.asarray(np.stack([light.irradiance for light in lights]), jnp.float32),
+        alpha=jnp.asarray(frags.alpha, jnp.float32),
+        light_names=tuple(light.name for light in lights),
+        width=scene.camera.width,
+        height=scene.camera.height,
+        background=tuple(float(b) for b in scene.render.background),
+        stats_items=tuple(sorted(stats.items())),
+    )
+
+
+class GroomSource:
+    """The groom of a scene: given, or loaded (only when something has to be computed)."""
+
+    def __init__(self, scene: Scene, groom: Groom | None):
+        self.settings = scene.groom
+        self._groom = groom
+
+    def groom(self) -> Groom:
+        if self._groom is None:
+            from ..groom import load_groom
+
+            self._groom = load_groom(self.settings)
+        return self._groom
+
+    def identity(self) -> str:
+        """What the groom's content depends on: its arrays if given, else settings and file."""
+        if self._groom is not None:
+            g = self._groom
+            return _digest(*(np.ascontiguousarray(a).tobytes() for a in (g.points, g.diameters, g.offsets)))
+        settings = json.dumps(dataclasses.asdict(self.settings), sort_keys=True)
+        if self.settings.path.startswith("procedural:"):
+            from ..groom import procedural
+
+            return _digest(settings, Path(procedural.__file__).read_bytes())
+        try:
+            stat = os.stat(self.settings.path)
+        except OSError:
+            raise InputError(f"{self.settings.path}: no such groom file") from None
+        return _digest(settings, f"{stat.st_size}:{stat.st_mtime_ns}")
+
+
+def is_big(groom: Groom) -> bool:
+    """Whether a step on this groom takes long enough to report."""
+    return groom.n_points >= PROGRESS_SEGMENTS
+
+
+def scene_key(scene: Scene, groom: GroomSource) -> str:
+    """Hash of everything the fragments depend on (the lights are added per light)."""
+    camera = scene.camera
+    settings = scene.render
+    return _digest(
+        np.concatenate([camera.origin, camera.target, camera.up]).astype(np.float64).tobytes(),
+        f"{camera.fov!r}:{camera.width}:{camera.height}",
+        f"{settings.antialias}:{settings.min_weight!r}:{settings.shadow_resolution}",
+        groom.identity(),
+        *(Path(m.__file__).read_bytes() for m in (camera_module, fragments_module, shadows_module)),
+    )
+
+
+def _digest(*parts) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        data = part if isinstance(part, bytes) else str(part).encode()
+        h.update(len(data).to_bytes(8, "little"))
+        h.update(data)
+    return h.hexdigest()[:32]
+
+
+def cache_directory() -> Path:
+    return Path(os.environ.get("AFHFIT_CACHE") or Path.home() / ".cache" / "afhfit") / "render"
+
+
+class Cache:
+    """npz files: ``fragments-KEY.npz`` (arrays and stats) and ``counts-KEY.npz`` per light."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+
+    def load_fragments(self, key: str) -> Fragments | None:
+        data = self._load(f"fragments-{key}.npz")
+        if data is None:
+            return None
+        return Fragments(stats=json.loads(str(data["stats"])), **{name: data[name] for name in FRAGMENT_FIELDS})
+
+    def save_fragments(self, key: str, frags: Fragments) -> None:
+        self._save(f"fragments-{key}.npz", stats=np.array(json.dumps(frags.stats)),
+                   **{name: getattr(frags, name) for name in FRAGMENT_FIELDS})
+
+    def load_counts(self, key: str) -> np.ndarray | None:
+        data = self._load(f"counts-{key}.npz")
+        return None if data is None else data["counts"]
+
+    def save_counts(self, key: str, counts: np.ndarray) -> None:
+        self._save(f"counts-{key}.npz", counts=counts)
+
+    def _load(self, name: str):
+        path = self.directory / name
+        try:
+            with np.load(path) as data:
+                return {k: data[k] for k in data.files}
+        except (OSError, ValueError, EOFError):
+            return None  # absent or unreadable: recompute (and overwrite)
+
+    def _save(self, name: str, **arrays) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(dir=self.directory, suffix=".tmp")
+        try:
+            with os.fdopen(handle, "wb") as f:
+                np.savez(f, **arrays)
+            os.replace(temporary, self.directory / name)  # atomic: readers never see half a file
+        except BaseException:
+            Path(temporary).unlink(missing_ok=True)
+            raise
+
+
+@contextmanager
+def progress(label: str, enabled: bool):
+    """One line on stderr: ``afhfit: LABEL ... 3.2 s``."""
+    if not enabled:
+        yield
+        return
+    print(f"afhfit: {label} ...", end="", file=sys.stderr, flush=True)
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        print(f" {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
