@@ -1,0 +1,127 @@
+"""One fitting problem: a shader kind, its free controls as y, the residuals and the start point.
+
+Built once per (scene, shader) and shared by every solver asked for, so that they all start from
+the same point and minimise the same loss:
+
+1. the free controls: every control but the frozen ones (``[fit] freeze``), passed to
+   ``shader_for`` so that components fixed off are not computed at all;
+2. the initial guess: the start preset (shader defaults, or ``[fit] start``) with every
+   brightness control scaled by sum(reference) / sum(render) over the train lights' masks (the
+   image is linear in that common scale, params.brightness_controls), so that the solver starts
+   with the right exposure and spends its steps on shape and colour;
+3. controls the images cannot see (a glint width with the glints fixed off, say): their
+   Jacobian columns at the start are exactly zero, so they are frozen too, and reported, instead
+   of leaving exact null directions to the solver. (The same compiled J^T J serves the
+   identifiability analysis at the solution.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import render as rendering
+from ..shading import shader_for
+from .data import FitData, Split
+from .params import Parametrisation, free_controls, parametrisation, scaled_brightness
+from .residuals import Residuals, brightness_ratio, relative_rmse, residual_data, residual_function, stage_weights
+from .settings import FitSettings
+
+@eqx.filter_jit
+def render_images(shader, params, prepared):
+    """(L, H, W, 3) linear images of a prepared scene; compiled once per shader configuration and scene shape."""
+    return rendering.render_linear(shader, params, prepared)
+
+
+@dataclass(frozen=True)
+class Problem:
+    kind: str
+    shader: object
+    parametrisation: Parametrisation
+    residuals: Callable  # r(y, (data, weights))
+    normal_equations: Callable  # (y, args) -> (J^T J, |r|^2)
+    data: Residuals
+    stages: tuple[np.ndarray, ...]  # level weights per stage, coarse to fine
+    y0: np.ndarray
+    start_scale: float  # brightness factor applied to the start preset
+    unseen: tuple[str, ...]  # free controls frozen because the images do not depend on them
+    fit_data: FitData
+
+    def params(self, y):
+        return self.parametrisation.params(jnp.asarray(y))
+
+    def args(self, stage: int):
+        return (self.data, jnp.asarray(self.stages[stage]))
+
+    def render(self, y, split: Split) -> np.ndarray:
+        return np.asarray(render_images(self.shader, self.params(y), split.prepared))
+
+    def split_error(self, y, split: Split) -> float:
+        """Mean over the split's lights of the relative RMSE (residuals.relative_rmse)."""
+        images = self.render(y, split)
+        return float(np.mean([relative_rmse(images[k], split.references[k], split.mask[k]) for k in range(len(split.light_names))]))
+
+
+def normal_equations_function(residuals: Callable) -> Callable:
+    """(y, args) -> (J^T J, |r|^2) with J = dr/dy, compiled once: used at the start (unseen
+    controls) and at the solution (identifiability.py)."""
+
+    @jax.jit
+    def normal_equations(y, args):
+        jacobian, residual = jax.jacfwd(lambda y: (residuals(y, args),) * 2, has_aux=True)(y)
+        return jacobian.T @ jacobian, jnp.sum(jnp.square(residual))
+
+    return normal_equations
+
+
+def unseen_controls(par: Parametrisation, hessian_diagonal: np.ndarray) -> frozenset[str]:
+    """The free controls all of whose coordinates have an exactly zero Jacobian column."""
+    unseen, start = set(), 0
+    for block in par.blocks:
+        stop = start + len(block.coordinate_names)
+        if not np.any(hessian_diagonal[start:stop] > 0):
+            unseen.update(block.controls)
+        start = stop
+    return frozenset(unseen)
+
+
+def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Problem:
+    """The problem of fitting ``kind`` from the ``start`` params to ``data``'s train lights."""
+    train = data.train
+    free = free_controls(start, settings.freeze)
+    shader = shader_for(kind, start, free)
+    scale = brightness_ratio(np.asarray(render_images(shader, start, train.prepared)), train.references, train.mask)
+    start = scaled_brightness(start, scale)
+    residuals_data = residual_data(train.prepared, train.references, train.mask, settings.levels, settings.epsilon)
+    stages = tuple(stage_weights(settings.levels))
+    all_levels = (residuals_data, jnp.asarray(stages[-1]))
+
+    par = parametrisation(start, free, shader)
+    residuals = residual_function(shader, par)
+    normal_equations = normal_equations_function(residuals)
+    hessian, _ = normal_equations(jnp.asarray(par.coordinates(start)), all_levels)
+    unseen = unseen_controls(par, np.diag(np.asarray(hessian)))
+    if unseen:
+        free = free - unseen
+        shader = shader_for(kind, start, free)
+        par = parametrisation(start, free, shader)
+        residuals = residual_function(shader, par)
+        normal_equations = normal_equations_function(residuals)
+    return Problem(
+        kind=kind,
+        shader=shader,
+        parametrisation=par,
+        residuals=residuals,
+        normal_equations=normal_equations,
+        data=residuals_data,
+        stages=stages,
+        y0=par.coordinates(start),
+        start_scale=scale,
+        unseen=tuple(sorted(unseen, key=list(par.slots).index)),
+        fit_data=data,
+    )

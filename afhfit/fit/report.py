@@ -1,0 +1,214 @@
+"""Scores per light, the fit report (report.json) and its printed table; ``afhfit eval``.
+
+Three errors per light, over the pixels that are hair in both images (residuals.hair_mask):
+
+- relative RMSE, sqrt(sum |render - reference|^2 / sum |reference|^2) in linear RGB: the
+  physical error, independent of exposure;
+- PSNR and SSIM (skimage.metrics) in display space: both images scaled so that the reference's
+  99th percentile of the brightest channel over the hair is 1, clipped, sRGB encoded. That is what
+  a person ranking renders against photographs compares (the paper's section 7.2); SSIM is taken
+  over the hair's bounding box, so that the black background does not inflate it.
+
+Train and heldout lights are always reported apart: the heldout ones say whether the controls
+found hold under lighting the fit did not see.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+from ..errors import InputError
+from ..io.atomic import write_text_atomic
+from ..io.images import linear_to_srgb
+from .residuals import hair_mask, reference_coverage, relative_rmse
+
+REPORT_FORMAT = "afhfit-fit-report"
+EVAL_FORMAT = "afhfit-eval-report"
+REPORT_VERSION = 1
+DISPLAY_PERCENTILE = 99.0
+SPLITS = ("train", "heldout")
+
+
+# ---------------------------------------------------------------- per-light scores
+
+
+def display_exposure(reference: np.ndarray, mask: np.ndarray) -> float:
+    """The factor that brings the reference's 99th percentile (brightest channel, hair only) to 1."""
+    values = np.asarray(reference)[mask].max(axis=-1) if mask.any() else np.asarray(reference).max(axis=-1).ravel()
+    level = float(np.percentile(values, DISPLAY_PERCENTILE)) if values.size else 0.0
+    return 1.0 / level if level > 0 else 1.0
+
+
+def display(image: np.ndarray, exposure: float) -> np.ndarray:
+    """Linear RGB -> sRGB-encoded values in [0, 1] at ``exposure``."""
+    return linear_to_srgb(np.asarray(image, np.float64) * exposure)
+
+
+def bounding_box(mask: np.ndarray) -> tuple[slice, slice]:
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return slice(0, mask.shape[0]), slice(0, mask.shape[1])
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
+def light_scores(render: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> dict:
+    """relative_rmse, psnr (dB) and ssim of one light (module docstring)."""
+    exposure = display_exposure(reference, mask)
+    shown_render, shown_reference = display(render, exposure), display(reference, exposure)
+    psnr = peak_signal_noise_ratio(shown_reference[mask], shown_render[mask], data_range=1.0) if mask.any() else math.nan
+    rows, cols = bounding_box(mask)
+    box_render, box_reference = shown_render[rows, cols], shown_reference[rows, cols]
+    side = min(box_render.shape[:2])
+    window = min(7, side if side % 2 else side - 1)
+    ssim = (
+        structural_similarity(box_reference, box_render, channel_axis=-1, data_range=1.0, win_size=window)
+        if window >= 3
+        else math.nan
+    )
+    return {
+        "relative_rmse": relative_rmse(render, reference, mask),
+        "psnr": _number(psnr),
+        "ssim": _number(ssim),
+    }
+
+
+def _number(value) -> float | None:
+    """JSON has no infinity or NaN: a perfect PSNR or an undefined score is written as null."""
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def score_split(split_name: str, names, renders: np.ndarray, references: np.ndarray, masks: np.ndarray) -> list[dict]:
+    return [
+        {"name": name, "split": split_name, **light_scores(renders[k], references[k], masks[k])}
+        for k, name in enumerate(names)
+    ]
+
+
+def summary(lights: list[dict]) -> dict:
+    """Mean of each score per split (None where a split has no scored light)."""
+    out = {}
+    for split in SPLITS:
+        rows = [row for row in lights if row["split"] == split]
+        out[split] = {
+            key: (float(np.mean(values)) if (values := [row[key] for row in rows if row[key] is not None]) else None)
+            for key in ("relative_rmse", "psnr", "ssim")
+        }
+        out[split]["lights"] = len(rows)
+    return out
+
+
+# ---------------------------------------------------------------- the printed table
+
+
+def _cell(value, form: str) -> str:
+    return "-" if value is None else format(value, form)
+
+
+def format_table(lights: list[dict], summaries: dict) -> str:
+    """Per-light errors, train then heldout, each split with its mean."""
+    width = max([len(row["name"]) for row in lights] + [12])
+    lines = [f"{'light':<{width}}  {'split':<8} {'rel. RMSE':>10} {'PSNR dB':>8} {'SSIM':>7}"]
+    for split in SPLITS:
+        rows = [row for row in lights if row["split"] == split]
+        for row in rows:
+            lines.append(
+                f"{row['name']:<{width}}  {split:<8} {_cell(row['relative_rmse'], '10.4f')} "
+                f"{_cell(row['psnr'], '8.2f')} {_cell(row['ssim'], '7.4f')}"
+            )
+        if rows:
+            mean = summaries[split]
+            lines.append(
+                f"{split + ' mean':<{width}}  {'':<8} {_cell(mean['relative_rmse'], '10.4f')} "
+                f"{_cell(mean['psnr'], '8.2f')} {_cell(mean['ssim'], '7.4f')}"
+            )
+    return "\n".join(lines)
+
+
+def format_fit_summary(report: dict) -> str:
+    seconds = report["seconds"]
+    lines = [
+        format_table(report["lights"], report["summary"]),
+        (
+            f"fit: {report['shader']} with {report['solver']}, {report['iterations']} iterations, "
+            f"{seconds['total']:.1f} s in all (prepare {seconds['prepare']:.1f} s, compile "
+            f"{seconds['compile']:.1f} s, solver {seconds['solver']:.1f} s)"
+            + ("; interrupted, best point so far kept" if report["interrupted"] else "")
+        ),
+    ]
+    if report["controls"]["unseen"]:
+        lines.append(f"not seen by the images, kept fixed: {', '.join(report['controls']['unseen'])}")
+    return "\n".join(lines)
+
+
+def write_json(path: Path, data: dict) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+# ---------------------------------------------------------------- afhfit eval
+
+
+def eval_command(args) -> int:
+    """``afhfit eval SCENE --preset P [--out DIR]``: render every light with the preset, score the
+    lights that have references, print the table and write it as JSON (DIR/report.json with the
+    renders in DIR/renders/, or without --out beside the preset as <preset>.eval.json)."""
+    from .. import render as rendering
+    from ..io.images import write_image
+    from ..io.presets import load_preset
+    from ..scene import load_scene
+    from .data import read_references
+    from .settings import fit_settings
+
+    scene = load_scene(args.scene)
+    settings = fit_settings(scene)
+    preset = load_preset(args.preset)
+    scored = [light for light in scene.lights if light.reference is not None]
+    if not scored:
+        raise InputError(f"{args.scene}: no light has a reference image to compare with")
+    for light in scored:
+        if not light.reference.is_file():
+            raise InputError(f"{light.reference}: no such reference image (light '{light.name}')")
+    references = {}
+    for split in SPLITS:
+        lights = [light for light in scored if light.split == split]
+        if lights:
+            rgb, alphas = read_references(scene, lights)
+            coverage = reference_coverage(rgb, alphas, settings.mask_threshold)
+            references.update({light.name: (rgb[k], coverage[k]) for k, light in enumerate(lights)})
+    images = rendering.render(scene, preset)
+    lights = []
+    for light in scored:
+        rgb, coverage = references[light.name]
+        rendered = np.asarray(images[light.name])
+        mask = hair_mask(coverage[None], rendered[..., 3])[0]
+        lights.append({"name": light.name, "split": light.split, **light_scores(rendered[..., :3], rgb, mask)})
+    summaries = summary(lights)
+    report = {
+        "format": EVAL_FORMAT,
+        "version": REPORT_VERSION,
+        "scene": scene.name,
+        "preset": str(args.preset),
+        "shader": preset.shader,
+        "lights": lights,
+        "summary": summaries,
+    }
+    print(format_table(lights, summaries))
+    out = getattr(args, "out", None)
+    if out is not None:
+        out = Path(out)
+        (out / "renders").mkdir(parents=True, exist_ok=True)
+        for name, image in images.items():
+            write_image(out / "renders" / f"{name}.exr", np.asarray(image))
+        write_json(out / "report.json", report)
+        print(f"wrote {out / 'report.json'}", file=sys.stderr)
+    else:
+        path = Path(args.preset).with_suffix(".eval.json")
+        write_json(path, report)
+        print(f"wrote {path}", file=sys.stderr)
+    return 0

@@ -1,0 +1,92 @@
+"""Parameter recovery: images rendered with known controls are fitted back from another start.
+
+The renders go through the same render_linear as the fit's (tests/helpers.py's hand-built
+prepared scene, a few hundred fragments), so a perfect fit exists and the controls that the
+images determine must come back.
+"""
+
+import numpy as np
+import pytest
+
+import afhfit.render as rendering
+from afhfit.fit import data as fit_data_module
+from afhfit.fit import fit_data
+from afhfit.fit.residuals import reference_coverage
+from afhfit.fit.settings import FitSettings
+from afhfit.shading import afc, shader_for
+
+from helpers import synthetic_prepared, synthetic_render_linear
+
+TRUTH = {
+    "r_color": [0.9, 0.85, 0.8],
+    "r_intensity": 0.4,
+    "r_shift": -7.0,
+    "r_width": 6.5,
+    "tt_color": [0.9, 0.7, 0.4],
+    "tt_intensity": 0.8,
+    "tt_shift": 3.5,
+    "tt_width": 4.0,
+    "tt_azimuthal_width": 20.0,
+    "trt_color": [0.85, 0.6, 0.3],
+    "trt_intensity": 0.35,
+    "trt_shift": 9.0,
+    "trt_width": 12.0,
+    "glint_intensity": 0.8,
+    "glint_width": 4.0,
+    "glint_angle_range": [32.0, 42.0],
+    "forward_color": [1.0, 0.9, 0.8],
+    "forward_intensity": 1.3,
+    "back_color": [1.0, 0.85, 0.7],
+    "back_intensity": 0.8,
+    "back_shift": 3.0,
+    "back_width": 5.0,
+}
+
+
+@pytest.fixture(autouse=True)
+def synthetic_renderer(monkeypatch):
+    monkeypatch.setattr(rendering, "render_linear", synthetic_render_linear, raising=False)
+
+
+def synthetic_split(params, seed: int, size: int = 24, lights: int = 3):
+    prepared = synthetic_prepared(size=size, lights=lights, seed=seed)
+    shader = shader_for("afc", params)
+    references = np.asarray(synthetic_render_linear(shader, params, prepared))
+    alpha = np.asarray(prepared.alpha)
+    coverage = reference_coverage(references, [alpha] * lights, 0.01)
+    return fit_data_module.split_from_arrays(prepared.light_names, prepared, references, coverage)
+
+
+LOBES = ("r", "tt", "trt")
+
+
+def products(values: dict) -> dict:
+    """Colours and intensities as the images determine them: colour x intensity for every pair,
+    and for the lobes also the albedo level max(colour) (params.AlbedoProduct)."""
+    out = dict(values)
+    for stem in ("forward", "back") + LOBES:
+        colour = np.asarray(out[f"{stem}_color"])
+        if stem in LOBES:
+            out[f"{stem}_level"] = colour.max()
+        out[f"{stem}_color"] = colour * out.pop(f"{stem}_intensity")
+    return out
+
+
+def test_fit_recovers_known_controls_from_the_default_start():
+    truth = afc.params_from_values(TRUTH, "truth")
+    data = fit_data_module.FitData(synthetic_split(truth, seed=0), synthetic_split(truth, seed=1))
+    settings = FitSettings(levels=1, max_steps=60, heldout_every=0.0)
+    result = fit_data(data, "afc", afc.params_from_values({}, "start"), settings, ("lm",), progress=None)
+
+    for light in result.report["lights"]:
+        assert light["relative_rmse"] < 1e-3, light
+    fitted = products(result.preset.values)
+    for name, value in products(TRUTH).items():
+        # the lobes' albedo levels reach the image only through the dim multiple scattering: the
+        # loosest directions of the report, recovered to 5% rather than 2%
+        np.testing.assert_allclose(fitted[name], value, rtol=0.05 if name.endswith("_level") else 0.02, err_msg=name)
+    identified = result.report["identifiability"]
+    assert set(identified["standard_errors"]) == set(result.problem.parametrisation.value_names)
+    loosest = set(identified["loosest_directions"][0]["coordinates"])
+    assert loosest & {"r_color[level]", "tt_color[level]", "trt_color[level]", "glint_angle_range[max-min]"}
+    assert result.report["solvers"][0]["iterations"] == result.report["iterations"]
