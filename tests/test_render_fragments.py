@@ -28,6 +28,11 @@ def world_at(cam, col, row, depth):
     return np.array([(col - cam.width / 2) * depth / f, (cam.height / 2 - row) * depth / f, DISTANCE - depth])
 
 
+def capped_length(start, end, diameter):
+    """Length with Mitsuba's round end caps counted in: pi/8 of the diameter at each end."""
+    return np.linalg.norm(np.asarray(end) - np.asarray(start)) + np.pi / 4 * diameter
+
+
 def silhouette_width(cam, diameter, point):
     """Film width of a fibre parallel to the film through ``point``: d f sqrt(z^2 + u^2) / z^2,
     u the offset across the fibre (the tangent lines from the eye to its circular section)."""
@@ -40,7 +45,7 @@ def test_thin_fibre_coverage_integrates_to_its_projected_area(antialias):
     cam = camera()
     start, end = np.array([-0.5, 0.1, 0.0]), np.array([0.5, 0.1, 0.0])
     frags = rasterise(cam, fibres((start, end)), antialias, min_weight=1e-6)
-    length_px = np.linalg.norm(end - start) * focal_length(cam) / DISTANCE
+    length_px = capped_length(start, end, 0.01) * focal_length(cam) / DISTANCE
     area = length_px * silhouette_width(cam, 0.01, start)
     assert silhouette_width(cam, 0.01, start) < 0.5  # sub-pixel: covers pixels fractionally
     assert frags.alpha.sum() == pytest.approx(area, rel=1e-5)
@@ -54,7 +59,8 @@ def test_wide_fibre_covers_whole_pixels_and_keeps_its_area():
     diameter = 4.0 * DISTANCE / focal_length(cam)  # about 4 pixels wide
     frags = rasterise(cam, fibres((start, end), diameter=diameter), 2, min_weight=1e-6)
     width = silhouette_width(cam, diameter, start)
-    assert frags.alpha.sum() == pytest.approx(40 * width, rel=1e-4)
+    length_px = capped_length(start, end, diameter) * focal_length(cam) / DISTANCE
+    assert frags.alpha.sum() == pytest.approx(length_px * width, rel=1e-4)
     np.testing.assert_allclose(frags.alpha[31:33, 12:48], 1.0, atol=1e-6)  # the middle rows: covered
 
 
@@ -88,7 +94,8 @@ def test_fragment_geometry_is_on_the_fibre():
     offset = frags.position - start
     along = offset @ axis
     np.testing.assert_allclose(np.linalg.norm(offset - along[:, None] * axis, axis=1), 0.0, atol=1e-5)
-    assert np.all((along > -1e-4) & (along < np.linalg.norm(end - start) + 1e-4))
+    cap = np.pi / 8 * 0.02
+    assert np.all((along > -cap - 1e-4) & (along < np.linalg.norm(end - start) + cap + 1e-4))
     np.testing.assert_allclose(frags.diameter, 0.02, rtol=1e-6)
 
 

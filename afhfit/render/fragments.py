@@ -15,12 +15,20 @@ position, tangent and diameter their weighted means. A pixel's alpha (coverage) 
 fragments' weights. Fragments lighter than ``min_weight`` are dropped and accounted for in the
 stats.
 
-A segment's area is deposited in pieces at most ``PIECE_LENGTH`` cells long (and as wide), each
-into the cell holding its centre, so a fibre's coverage adds up to its projected area.
+The areas are exact. A ribbon is walked along its major film axis a (x or y, whichever it spans
+more of), one column of cells at a time; between a and a + da its minor-axis edges bot(a) and
+top(a) are linear, and its area in the cell of minor rows [r, r + 1] is
+
+    integral of |[bot(a), top(a)] n [r, r + 1]| da = integral of G(top(a) - r) - G(bot(a) - r) da,
+
+with G(u) = clip(u, 0, 1), whose integral along a linear path is a difference of its
+antiderivative H(u) = G(u)^2 / 2 + max(0, u - 1). The ribbon's ends are cut across the major
+axis, so the segments of a polyline meet without gaps; a strand's two ends are lengthened by the
+area of Mitsuba's round caps.
 
 Dense hair hides most of itself. Segments are rasterised front to back in chunks; before a chunk,
 the transmittance of every cell through the fibres entirely in front of the chunk is known, and
-pieces (and whole segments, through a dilated maximum) that can only land where it is below
+cells (and whole segments, through a dilated maximum) that can only be covered where it is below
 ``NEGLIGIBLE * min_weight`` are culled. Their weight, at most area * transmittance, is summed into
 an upper bound reported with the stats; the visible result is the same.
 """
@@ -36,8 +44,7 @@ from ..groom.strands import Groom
 from ..scene import Camera
 from .camera import NEAR_CLIP, focal_length, to_camera_space
 
-PIECE_LENGTH = 1.0  # cells: a piece's coverage lands in the one cell holding its centre
-PIECES_PER_CHUNK = 1_000_000  # pieces rasterised at once: the occlusion buffer is updated between chunks
+CELLS_PER_CHUNK = 2_000_000  # cells rasterised at once: the occlusion buffer is updated between chunks
 OPAQUE = 1.0 - 1e-9  # alpha clamp so that log(1 - alpha) stays finite
 NEGLIGIBLE = 1e-2  # cell weights below this times min_weight (per pixel) are dropped before merging
 CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment-level occlusion test
@@ -47,7 +54,7 @@ CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment
 class Fragments:
     """Weighted fragments of a view and its coverage; arrays of length F unless noted."""
 
-    pixel: np.ndarray  # int32, row * width + col
+    pixel: np.ndarray  # int32, row * width + col, ascending
     weight: np.ndarray  # float32, compositing weight (fraction of the pixel)
     tangent: np.ndarray  # (F, 3) float32, unit, world, root to tip
     position: np.ndarray  # (F, 3) float32, world, on the fibre axis
@@ -64,7 +71,7 @@ def _take(record, which):
 
 @dataclass(frozen=True)
 class Strips:
-    """Straight ribbons on the film in cell units: one per segment, or per lane of a wide one.
+    """Segments on the film in cell units, as ribbons.
 
     Arrays are (G,) except ``ends``: (8, G) float32 rows x, y, dx, dy (start, start -> end),
     width at start, width at end, 1/z at start, 1/z at end (1/z varies linearly on the film).
@@ -81,9 +88,6 @@ class Strips:
     @property
     def nearest_depth(self) -> np.ndarray:
         return 1.0 / np.maximum(self.ends[6], self.ends[7])
-
-    def pieces_along(self) -> np.ndarray:
-        return np.maximum(1, np.ceil(self.length / PIECE_LENGTH)).astype(np.int64)
 
     def area(self) -> np.ndarray:
         """Cells covered: mean width times length."""
@@ -117,9 +121,27 @@ def silhouette_width(q: np.ndarray, axis: np.ndarray, diameter: np.ndarray, foca
     return diameter * focal * cross_norm / (z * z * np.maximum(projected, 1e-300))
 
 
+def capped_segments(groom: Groom):
+    """``groom.segments()`` with each strand's ends pushed out by pi/8 of the diameter.
+
+    Mitsuba's linear curves end in round caps; half a disc of radius r has the area of the
+    fibre's width 2 r times pi r / 4, so the end segments grow by that much.
+    """
+    p0, p1, d0, d1, strand = groom.segments()
+    first = np.ones(len(strand), bool)
+    first[1:] = strand[1:] != strand[:-1]
+    last = np.ones(len(strand), bool)
+    last[:-1] = strand[1:] != strand[:-1]
+    axis = (p1 - p0).astype(np.float64)
+    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-30)
+    p0 = p0 - np.where(first, np.pi / 8 * d0, 0.0)[:, None] * axis
+    p1 = p1 + np.where(last, np.pi / 8 * d1, 0.0)[:, None] * axis
+    return p0, p1, d0, d1, strand
+
+
 def film_strips(camera: Camera, groom: Groom, antialias: int) -> Strips:
     """The groom's segments as strips in cell units, those in front of the camera and on the film."""
-    p0, p1, d0, d1, strand = groom.segments()
+    p0, p1, d0, d1, strand = capped_segments(groom)
     q0, q1 = to_camera_space(camera, p0), to_camera_space(camera, p1)
     index = np.flatnonzero((q0[:, 2] > NEAR_CLIP) & (q1[:, 2] > NEAR_CLIP))
     q0, q1 = q0[index], q1[index]
@@ -137,36 +159,96 @@ def film_strips(camera: Camera, groom: Groom, antialias: int) -> Strips:
     strips = Strips(ends, strand[index], index.astype(np.int32))
     x_lo, y_lo, x_hi, y_hi = strips.box()
     on_film = (x_hi >= 0) & (y_hi >= 0) & (x_lo <= camera.width * antialias) & (y_lo <= camera.height * antialias)
-    return split_into_lanes(strips.take(np.flatnonzero(on_film)))
+    return strips.take(np.flatnonzero(on_film))
 
 
-def split_into_lanes(strips: Strips) -> Strips:
-    """Split strips wider than PIECE_LENGTH into parallel lanes of equal width.
+@dataclass(frozen=True)
+class Ribbons:
+    """Strips in (major, minor) film axes, oriented so that the major coordinate grows.
 
-    Lane j of n is offset by o_j = (j + 1/2)/n - 1/2 of the local width along the unit normal
-    (-dy, dx)/length, and is 1/n as wide; its ends are offset by o_j w0 and o_j w1.
+    ``start`` (a, b), ``span`` da >= 0, ``slope`` db/da in [-1, 1], minor half-thickness at both
+    ends ``half`` (2, G) (the perpendicular half-width stretched by sqrt(1 + slope^2)); ``steep``:
+    the major axis is y; ``flipped``: start and end were swapped.
     """
-    lanes = np.maximum(1, np.ceil(np.maximum(strips.ends[4], strips.ends[5]) / PIECE_LENGTH)).astype(np.int64)
-    if np.all(lanes == 1):
-        return strips
-    wide = strips.take(np.repeat(np.arange(len(lanes)), lanes))
-    n = np.repeat(lanes, lanes).astype(np.float32)
-    j = np.arange(len(n)) - np.repeat(np.cumsum(lanes) - lanes, lanes)
-    offset = (j + 0.5) / n - 0.5
-    x, y, dx, dy, w0, w1, iz0, iz1 = wide.ends
-    length = np.maximum(np.hypot(dx, dy), 1e-12)
-    nx, ny = np.where(length > 1e-6, -dy / length, 1.0), np.where(length > 1e-6, dx / length, 0.0)
-    ends = np.stack([
-        x + offset * w0 * nx, y + offset * w0 * ny,
-        dx + offset * (w1 - w0) * nx, dy + offset * (w1 - w0) * ny,
-        w0 / n, w1 / n, iz0, iz1,
-    ]).astype(np.float32)
-    return Strips(ends, wide.strand, wide.segment)
+
+    a: np.ndarray
+    b: np.ndarray
+    span: np.ndarray
+    slope: np.ndarray
+    half: np.ndarray
+    steep: np.ndarray
+    flipped: np.ndarray
+
+
+def ribbons(strips: Strips) -> Ribbons:
+    x, y, dx, dy, w0, w1 = strips.ends[:6]
+    steep = np.abs(dy) > np.abs(dx)
+    a, b = np.where(steep, y, x), np.where(steep, x, y)
+    da, db = np.where(steep, dy, dx), np.where(steep, dx, dy)
+    flipped = da < 0
+    slope = np.where(da != 0, db / np.where(da != 0, da, 1), 0).astype(np.float32)
+    stretch = 0.5 * np.sqrt(1 + slope * slope)
+    return Ribbons(
+        a=np.where(flipped, a + da, a), b=np.where(flipped, b + db, b), span=np.abs(da), slope=slope,
+        half=np.stack([np.where(flipped, w1, w0), np.where(flipped, w0, w1)]) * stretch,
+        steep=steep, flipped=flipped,
+    )
+
+
+def cells_estimate(strips: Strips) -> np.ndarray:
+    """An upper bound of the cells each strip touches: columns times rows per column."""
+    r = ribbons(strips)
+    rows = np.ceil(np.abs(r.slope) + 2 * r.half.max(axis=0)) + 2
+    return ((np.floor(r.a + r.span) - np.floor(r.a) + 1) * rows).astype(np.int64)
+
+
+def _mean_clip(u0: np.ndarray, u1: np.ndarray) -> np.ndarray:
+    """Mean of G(u) = clip(u, 0, 1) along the straight path u0 -> u1: (H(u1) - H(u0)) / (u1 - u0)."""
+    g0, g1 = np.clip(u0, 0, 1), np.clip(u1, 0, 1)
+    h0 = 0.5 * g0 * g0 + np.maximum(u0 - 1, 0)
+    h1 = 0.5 * g1 * g1 + np.maximum(u1 - 1, 0)
+    step = u1 - u0
+    moving = np.abs(step) > 1e-4
+    return np.where(moving, (h1 - h0) / np.where(moving, step, 1), np.clip(0.5 * (u0 + u1), 0, 1))
+
+
+def cover_cells(strips: Strips):
+    """Every cell a strip's ribbon covers, with the exact area (module docstring).
+
+    Returns (col, row, area, tau, source): ``tau`` the film parameter of the covered part's middle
+    along the original (unflipped) strip, ``source`` the strip's index.
+    """
+    r = ribbons(strips)
+    first = np.floor(r.a).astype(np.int64)
+    n_cols = np.floor(r.a + r.span).astype(np.int64) - first + 1
+    s = np.repeat(np.arange(len(n_cols), dtype=np.int32), n_cols)
+    col = (first[s] + np.arange(len(s)) - np.repeat(np.cumsum(n_cols) - n_cols, n_cols)).astype(np.float32)
+    lo = np.maximum(col, r.a[s])
+    hi = np.minimum(col + 1, r.a[s] + r.span[s])
+    along_lo, along_hi = lo - r.a[s], hi - r.a[s]  # distance from the start, along the major axis
+    fraction = np.float32(1) / np.maximum(r.span[s], np.float32(1e-12))
+    half_lo = r.half[0, s] + (r.half[1, s] - r.half[0, s]) * along_lo * fraction
+    half_hi = r.half[0, s] + (r.half[1, s] - r.half[0, s]) * along_hi * fraction
+    axis_lo, axis_hi = r.b[s] + r.slope[s] * along_lo, r.b[s] + r.slope[s] * along_hi
+    bottom = np.floor(np.minimum(axis_lo - half_lo, axis_hi - half_hi))
+    n_rows = (np.floor(np.maximum(axis_lo + half_lo, axis_hi + half_hi)) - bottom + 1).astype(np.int64)
+    n_rows[hi <= lo] = 0  # the end column of a strip ending exactly on a cell edge
+    k = np.repeat(np.arange(len(n_rows), dtype=np.int32), n_rows)
+    row = bottom[k] + (np.arange(len(k)) - np.repeat(np.cumsum(n_rows) - n_rows, n_rows)).astype(np.float32)
+    top_lo, top_hi = axis_lo[k] + half_lo[k] - row, axis_hi[k] + half_hi[k] - row
+    bot_lo, bot_hi = axis_lo[k] - half_lo[k] - row, axis_hi[k] - half_hi[k] - row
+    area = (hi - lo)[k] * (_mean_clip(top_lo, top_hi) - _mean_clip(bot_lo, bot_hi))
+    source = s[k]
+    tau = (0.5 * (along_lo + along_hi) * fraction)[k]
+    tau = np.where(r.flipped[source], 1 - tau, tau)
+    steep = r.steep[source]
+    major, minor = col[k], row
+    return np.where(steep, minor, major), np.where(steep, major, minor), area, tau, source
 
 
 @dataclass(frozen=True)
 class CellEntries:
-    """One strand's coverage of one cell (consecutive pieces in the same cell merged)."""
+    """One strand's coverage of one cell."""
 
     cell: np.ndarray  # int64, (row * width + col) * aa^2 + sub_row * aa + sub_col
     depth: np.ndarray  # float32
@@ -188,9 +270,8 @@ class Film:
     def n_cells(self) -> int:
         return self.width * self.height * self.aa * self.aa
 
-    def cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Cell index of film positions in cell units, and whether they are on the film."""
-        col, row = np.floor(x), np.floor(y)
+    def cells(self, col: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cell index of integer-valued film cell coordinates, and whether they are on the film."""
         pixel_col, pixel_row = np.floor(col / self.aa), np.floor(row / self.aa)
         inside = (pixel_col >= 0) & (pixel_col < self.width) & (pixel_row >= 0) & (pixel_row < self.height)
         sub = ((row - pixel_row * self.aa) * self.aa + (col - pixel_col * self.aa)).astype(np.int64)
@@ -199,34 +280,25 @@ class Film:
 
 
 def rasterise_strips(strips: Strips, film: Film, log_t_front: np.ndarray, log_cull: float):
-    """Cut the strips into pieces, cull occluded ones, merge runs into cell entries.
+    """Cover the strips' cells, cull the occluded ones, and make cell entries.
 
-    Piece k of n sits at film parameter tau = (k + 1/2)/n; as 1/z is linear on the film, its
-    depth is 1/(1/z(tau)) and its parameter along the 3D segment ``t = tau (1/z1) / (1/z(tau))``.
-    Returns the entries and the culled weight bound (sum of area * transmittance, cells).
+    As 1/z is linear on the film, an entry at film parameter tau has depth 1/(1/z(tau)) and lies at
+    ``t = tau (1/z1) / (1/z(tau))`` along the 3D segment. Returns the entries and the culled
+    weight bound (sum of area * transmittance, in cells).
     """
-    along = strips.pieces_along()
-    source = np.repeat(np.arange(len(along), dtype=np.int32), along)
-    per_piece = np.repeat(np.vstack([strips.ends, (1.0 / along)[None].astype(np.float32)]), along, axis=1)
-    x, y, dx, dy, w0, w1, iz0, iz1, step = per_piece
-    first = np.repeat((np.cumsum(along) - along).astype(np.int32), along)
-    tau = (np.arange(len(source), dtype=np.int32) - first + np.float32(0.5)) * step
-    cell, inside = film.cells(x + tau * dx, y + tau * dy)
-    area = (w0 + tau * (w1 - w0)) * np.hypot(dx, dy) * step
+    col, row, area, tau, source = cover_cells(strips)
+    cell, inside = film.cells(col, row)
     log_t = log_t_front[cell]
-    visible = inside & (log_t >= log_cull)
-    culled = float(np.sum(area[inside & ~visible] * np.exp(log_t[inside & ~visible]), dtype=np.float64))
+    covered = inside & (area > 0)
+    visible = covered & (log_t >= log_cull)
+    culled = float(np.sum(area[covered & ~visible] * np.exp(log_t[covered & ~visible]), dtype=np.float64))
     keep = np.flatnonzero(visible)
-    cell, source, area, tau = cell[keep], source[keep], area[keep], tau[keep]
-    starts = _run_starts(cell, source)
-    middle = (starts + np.append(starts[1:], len(cell))) // 2
-    s, tau_mid = source[middle], tau[middle]
-    inv_depth = strips.ends[6, s] + tau_mid * (strips.ends[7, s] - strips.ends[6, s])
+    s, tau = source[keep], tau[keep]
+    iz0, iz1 = strips.ends[6, s], strips.ends[7, s]
+    inv_depth = iz0 + tau * (iz1 - iz0)
     entries = CellEntries(
-        cell=cell[starts], depth=(1.0 / inv_depth).astype(np.float32),
-        area=np.add.reduceat(area, starts) if len(starts) else area[:0],
-        strand=strips.strand[s], segment=strips.segment[s],
-        t=(tau_mid * strips.ends[7, s] / inv_depth).astype(np.float32),
+        cell=cell[keep], depth=(1.0 / inv_depth).astype(np.float32), area=area[keep].astype(np.float32),
+        strand=strips.strand[s], segment=strips.segment[s], t=(tau * iz1 / inv_depth).astype(np.float32),
     )
     return entries, culled
 
@@ -286,23 +358,23 @@ def max_filter(image: np.ndarray, radius: int) -> np.ndarray:
 def occluded_strips(strips: Strips, buffer: OcclusionBuffer, log_cull: float) -> tuple[np.ndarray, np.ndarray]:
     """Which strips lie, whole, where the transmittance in front is below the culling threshold.
 
-    Points every ``2 r`` pixels along a strip (ends included) are within ``r`` pixels of every
-    point of its centre line, where its pieces land; the transmittance dilated by ``r`` pixels at
-    those points bounds it under the whole strip. Returns the mask and that bound (log).
+    With points every r pixels along a strip (ends included), every cell its ribbon covers is
+    within r/2 + width/2 pixels of one of them, so for strips at most r pixels wide the
+    transmittance dilated by r pixels, read at those points, bounds it under the whole ribbon.
+    Returns the mask and that bound (log).
     """
-    radius = CULL_RADIUS
-    dilated = max_filter(buffer.pixel_maximum(), radius)
     film = buffer.film
-    x, y, dx, dy = strips.ends[:4]
-    spacing = 2.0 * radius * film.aa
-    n = (np.ceil(strips.length / spacing) + 1).astype(np.int64)
+    dilated = max_filter(buffer.pixel_maximum(), CULL_RADIUS)
+    x, y, dx, dy, w0, w1 = strips.ends[:6]
+    n = (np.ceil(strips.length / (CULL_RADIUS * film.aa)) + 1).astype(np.int64)
     source = np.repeat(np.arange(len(n)), n)
     first = np.repeat(np.cumsum(n) - n, n)
     tau = (np.arange(len(source)) - first) / np.repeat(n - 1, n).astype(np.float32)
     col = np.clip(np.floor((x[source] + tau * dx[source]) / film.aa), 0, film.width - 1).astype(np.int64)
     row = np.clip(np.floor((y[source] + tau * dy[source]) / film.aa), 0, film.height - 1).astype(np.int64)
     bound = np.maximum.reduceat(dilated[row, col], np.cumsum(n) - n) if len(n) else np.zeros(0)
-    return bound < log_cull, bound
+    narrow = np.maximum(w0, w1) <= CULL_RADIUS * film.aa
+    return narrow & (bound < log_cull), bound
 
 
 def sort_order(key: np.ndarray, key_bound: int) -> np.ndarray:
@@ -395,9 +467,9 @@ def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None
     """
     order = np.argsort(strips.nearest_depth, kind="stable")
     strips = strips.take(order)
-    along = strips.pieces_along()
-    chunk_of = (np.cumsum(along) - along) // PIECES_PER_CHUNK
-    bounds = np.append(np.flatnonzero(np.diff(chunk_of)) + 1, len(along))
+    cells = cells_estimate(strips)
+    chunk_of = (np.cumsum(cells) - cells) // CELLS_PER_CHUNK
+    bounds = np.append(np.flatnonzero(np.diff(chunk_of)) + 1, len(cells))
     buffer = OcclusionBuffer(film)
     log_cull = float(np.log(NEGLIGIBLE * min_weight * film.aa * film.aa))
     culled = 0.0
@@ -407,9 +479,9 @@ def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None
         buffer.commit(float(chunk.nearest_depth[0]) if end > start else np.inf)
         hidden, log_t = occluded_strips(chunk, buffer, log_cull)
         culled += float(np.sum(chunk.area()[hidden] * np.exp(log_t[hidden]), dtype=np.float64))
-        entries, culled_pieces = rasterise_strips(chunk.take(np.flatnonzero(~hidden)), film, buffer.log_t, log_cull)
+        entries, culled_cells = rasterise_strips(chunk.take(np.flatnonzero(~hidden)), film, buffer.log_t, log_cull)
         buffer.add(entries)
-        culled += culled_pieces
+        culled += culled_cells
         start = end
         if progress is not None:
             progress((k + 1) / len(bounds))
@@ -435,7 +507,7 @@ def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, p
     pixel = entries.cell // (antialias * antialias)
     alpha = np.bincount(pixel, weights=weight, minlength=camera.width * camera.height)
     kept = weight >= NEGLIGIBLE * min_weight
-    world = tuple(np.asarray(a, np.float32) for a in groom.segments()[:4])
+    world = tuple(np.asarray(a, np.float32) for a in capped_segments(groom)[:4])
     merged = merge_per_strand(pixel[kept], weight[kept], _take(entries, np.flatnonzero(kept)), groom.n_strands, world)
     light = merged["weight"] < min_weight
     total = float(alpha.sum())
