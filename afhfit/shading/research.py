@@ -93,13 +93,13 @@ class ResearchParams(eqx.Module):
 
 def longitudinal_variance(beta_m):
     """v_p of M_p: v = (0.726 b + 0.812 b^2 + 3.7 b^20)^2, v_TT = v/4, v_TRT = v_p>=3 = 4 v
-    (Chiang et al. 2016 eq. 7, pbrt-v4 HairBxDF)."""
+    (Chiang et al. 2016's roughness fit; pbrt-v4 HairBxDF constructor)."""
     v = jnp.square(0.726 * beta_m + 0.812 * beta_m**2 + 3.7 * beta_m**20)
     return jnp.stack([v, 0.25 * v, 4.0 * v, 4.0 * v])
 
 
 def logistic_scale(beta_n):
-    """s = sqrt(pi/8) (0.265 b + 1.194 b^2 + 5.372 b^22) (Chiang et al. 2016 eq. 8)."""
+    """s = sqrt(pi/8) (0.265 b + 1.194 b^2 + 5.372 b^22) (Chiang et al. 2016; pbrt-v4 HairBxDF constructor)."""
     return SQRT_PI_OVER_8 * (0.265 * beta_n + 1.194 * beta_n**2 + 5.372 * beta_n**22)
 
 
@@ -115,7 +115,7 @@ def tilted_inclination(theta_i, k, alpha):
 
 def longitudinal(theta_i, theta_r, v):
     """M_p = exp(-sin theta_i sin theta_r / v) I0(cos theta_i cos theta_r / v) / (2 v sinh(1/v))
-    (d'Eon et al. 2011 eq. 7; pbrt's Mp).
+    (d'Eon et al. 2011's longitudinal lobe; pbrt-v4 Mp).
 
     Written as i0e(a) exp(-2 sin^2((theta_i + theta_r)/2) / v) / (v (1 - exp(-2/v))): the large
     terms a - b - 1/v cancel analytically, so any v (0.0004 to 100) is stable in float32, and
@@ -152,7 +152,7 @@ def fresnel(cos_theta, eta):
 def refraction(theta_i, h, eta):
     """(gamma_i, gamma_t, cos theta_t): the offset angle gamma_i = asin h and its refracted angle
     in the normal plane, sin gamma_t = h / eta' with Bravais' eta' = sqrt(eta^2 - sin^2 theta) /
-    cos theta (Marschner et al. 2003 section 4.1; written h cos theta / sqrt(eta^2 - sin^2 theta),
+    cos theta (Marschner et al. 2003, Bravais index; written h cos theta / sqrt(eta^2 - sin^2 theta),
     finite at grazing), and the refracted inclination, sin theta_t = sin theta_i / eta."""
     sin_i, cos_i = jnp.sin(theta_i), jnp.cos(theta_i)
     sin_gamma_t = h * (cos_i / jnp.sqrt(eta**2 - sin_i**2))[..., None]
@@ -169,8 +169,8 @@ def crossing_transmittance(sigma_a, gamma_t, cos_theta_t):
 def attenuations(f, one_minus_f, T, one_minus_T):
     """A_p of pbrt's Ap and the fraction absorbed, on (..., H) offsets and 3 channels.
 
-    A_0 = f, A_1 = (1 - f)^2 T, A_2 = A_1 T f, A_>=3 = A_2 T f / (1 - T f) (Marschner eq. 9,
-    Chiang et al. eq. 6), and absorbed = 1 - sum_p A_p = (1 - f)(1 - T) / (1 - T f). With
+    A_0 = f, A_1 = (1 - f)^2 T, A_2 = A_1 T f, A_>=3 = A_2 T f / (1 - T f) (Marschner et al. 2003's
+    circular fibre; pbrt-v4 Ap), and absorbed = 1 - sum_p A_p = (1 - f)(1 - T) / (1 - T f). With
     r = (1 - f) / (1 - T f), 1 - T f = (1 - T) + T (1 - f), both exactly: no cancellation as
     absorption vanishes (r -> 1) and no 0/0 at f = 1, T = 1 (r = 1 there, its limit along T = 1).
     Below RATIO_FLOOR (only reached with f = 1 at exact grazing and almost no absorption, where r
@@ -192,7 +192,7 @@ def attenuations(f, one_minus_f, T, one_minus_T):
 
 
 def exit_azimuth(p, gamma_i, gamma_t):
-    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (Marschner et al. 2003 eq. 3)."""
+    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (Marschner et al. 2003's circular fibre; pbrt-v4 Phi)."""
     return 2.0 * p * gamma_t - 2.0 * gamma_i + p * math.pi
 
 
@@ -305,12 +305,13 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
         back=back * present,
         absorbed=absorbed,
         shift=lobe_shifts(params.cuticle_tilt),
-        variance=0.25 * longitudinal_variance(params.longitudinal_roughness),  # v_p in theta_r + theta_i
+        variance=0.25 * longitudinal_variance(params.longitudinal_roughness),  # v_p is in theta_i + theta_r = 2 theta_h
     )
 
 
 def forward_scattering(params: ResearchParams, front_energy, theta_i, theta_r, variance_f):
-    """f_s^scatter = sum_p M^G_p N^G_p (Zinke et al. 2008 eq. 13, with M_p for the Gaussians).
+    """f_s^scatter = sum_p M^G_p N^G_p (Zinke et al. 2008's global multiple scattering, with M_p
+    for its Gaussians).
 
     N^G_p = E_p,front(theta_i) / pi, the average of A_p N_p over the front half of azimuths;
     M^G_p = M_p convolved with the forward spread sigma_f^2 (theta_h): the d'Eon lobe of variance
@@ -364,10 +365,7 @@ class ResearchShader(AbstractShader):
         """Plain Dual Scattering (Zinke et al. 2008) on S, per unit irradiance, times ``intensity``."""
         geom = broadcast_geometry(geom)
         energies, table = self.multiple_scattering_table(params)
-        at = ds.lookup(table, geom.theta_i)
-        size = energies.front.shape[0]
-        front = ds.lookup(energies.front.reshape(size, -1), geom.theta_i)
-        front = front.reshape(front.shape[:-1] + energies.front.shape[1:])  # (..., P, 3)
+        at, front = ds.lookup((table, energies.front), geom.theta_i)  # front: (..., P, 3)
         path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
         theta_h, theta_d = 0.5 * (geom.theta_i + geom.theta_r), 0.5 * (geom.theta_r - geom.theta_i)
         f_back_direct = ds.backscattering(theta_h, theta_d, at.A_b, at.delta_b, at.sigma_b2)
