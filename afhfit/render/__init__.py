@@ -18,14 +18,14 @@ __all__ = ["PreparedScene", "prepare_scene", "render", "render_linear"]
 _render_jit = eqx.filter_jit(render_linear)
 
 
-def render(scene, preset: dict, light_names=None) -> dict[str, np.ndarray]:
-    """Render ``preset`` (a preset dict, CONTRACT.md "Preset file") under the scene's lights.
+def render(scene, preset, light_names=None) -> dict[str, np.ndarray]:
+    """Render ``preset`` (an afhfit.io.presets.Preset) under the scene's lights.
 
     Returns {light name: float32 (H, W, 4)}: linear RGB and A = hair coverage.
     """
-    from ..shading import shader_and_params
+    from ..shading import shader_for
 
-    shader, params = shader_and_params(preset)
+    shader, params = shader_for(preset.shader, preset.params), preset.params
     prepared = prepare_scene(scene, light_names=light_names)
     images = np.asarray(_render_jit(shader, params, prepared))
     alpha = np.asarray(prepared.alpha)[..., None]
