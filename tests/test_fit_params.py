@@ -92,8 +92,10 @@ def test_colour_times_intensity_is_one_block_of_three_when_only_the_product_is_s
 
 
 def test_lobe_colours_are_albedos_when_multiple_scattering_is_on():
+    """Then a lobe is its product (3 coordinates) and its albedo level (1): 4, not 3."""
     par = afc_map(afc_params())
-    assert {"r_color[r]", "r_intensity", "tt_color[g]", "tt_intensity"} <= set(par.coordinate_names)
+    lobe = [n for n in par.coordinate_names if n.startswith("tt_color") or n == "tt_intensity"]
+    assert lobe == ["tt_color*tt[r]", "tt_color*tt[g]", "tt_color*tt[b]", "tt_color[level]"]
     # the adjusts only ever multiply: products
     assert "forward_color*forward[r]" in par.coordinate_names
     assert "back_color*back[b]" in par.coordinate_names

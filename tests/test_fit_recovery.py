@@ -1,12 +1,11 @@
 """Parameter recovery: images rendered with known controls are fitted back from another start.
 
-The renders go through the same render_linear as the fit's (tests/helpers.py's hand-built
-prepared scene, a few hundred fragments), so a perfect fit exists and the controls that the
+The references are rendered by afhfit's own render_linear on a hand-built prepared scene
+(tests/helpers.py, a few hundred fragments), so a perfect fit exists and the controls that the
 images determine must come back.
 """
 
 import numpy as np
-import pytest
 
 import afhfit.render as rendering
 from afhfit.fit import data as fit_data_module
@@ -15,7 +14,7 @@ from afhfit.fit.residuals import reference_coverage
 from afhfit.fit.settings import FitSettings
 from afhfit.shading import afc, shader_for
 
-from helpers import synthetic_prepared, synthetic_render_linear
+from helpers import synthetic_prepared
 
 TRUTH = {
     "r_color": [0.9, 0.85, 0.8],
@@ -43,15 +42,10 @@ TRUTH = {
 }
 
 
-@pytest.fixture(autouse=True)
-def synthetic_renderer(monkeypatch):
-    monkeypatch.setattr(rendering, "render_linear", synthetic_render_linear, raising=False)
-
-
 def synthetic_split(params, seed: int, size: int = 24, lights: int = 3):
     prepared = synthetic_prepared(size=size, lights=lights, seed=seed)
     shader = shader_for("afc", params)
-    references = np.asarray(synthetic_render_linear(shader, params, prepared))
+    references = np.asarray(rendering.render_linear(shader, params, prepared))
     alpha = np.asarray(prepared.alpha)
     coverage = reference_coverage(references, [alpha] * lights, 0.01)
     return fit_data_module.split_from_arrays(prepared.light_names, prepared, references, coverage)

@@ -29,7 +29,7 @@ area of Mitsuba's round caps.
 Dense hair hides most of itself. Segments are rasterised front to back in chunks; before a chunk,
 the transmittance of every cell through the fibres entirely in front of the chunk is known, and
 cells (and whole segments, through a dilated maximum) that can only be covered where it is below
-``NEGLIGIBLE * min_weight`` are culled. Their weight, at most area * transmittance, is summed into
+``CULL * min_weight`` are culled. Their weight, at most area * transmittance, is summed into
 an upper bound reported with the stats; the visible result is the same.
 """
 
@@ -44,9 +44,14 @@ from ..groom.strands import Groom
 from ..scene import Camera
 from .camera import NEAR_CLIP, focal_length, to_camera_space
 
-CELLS_PER_CHUNK = 2_000_000  # cells rasterised at once: the occlusion buffer is updated between chunks
+CHUNKS = 128  # the segments are rasterised in this many chunks, front to back ...
+MIN_CELLS_PER_CHUNK = 200_000  # ... of at least this many (estimated) cells
 OPAQUE = 1.0 - 1e-9  # alpha clamp so that log(1 - alpha) stays finite
-NEGLIGIBLE = 1e-2  # cell weights below this times min_weight (per pixel) are dropped before merging
+# Cell weights below NEGLIGIBLE * min_weight are dropped before merging into fragments: a fragment
+# gathers one entry per cell of its pixel (two where a joint of its strand lies in the cell), so
+# one built from such entries alone would weigh less than min_weight and be dropped anyway.
+NEGLIGIBLE = 0.5
+CULL = 0.05  # cells where the transmittance in front is below CULL * min_weight are not rasterised
 CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment-level occlusion test
 
 
@@ -107,22 +112,23 @@ class Strips:
 def silhouette_width(q: np.ndarray, axis: np.ndarray, diameter: np.ndarray, focal: float) -> np.ndarray:
     """Projected width (pixels of focal length ``focal``) of a fibre at camera-space point ``q``.
 
-    The silhouette is offset by ``b = unit(axis x q)`` (perpendicular to the axis and the view
-    ray). With J the Jacobian of the film position, J v = -(f/z) P v, P v = v_xy - q_xy v_z / z,
-    the width across the projected axis is d |J axis x J b| / |J axis|, and since the projected
-    area of a parallelogram (a, b) at q is f^2 |q . (a x b)| / z^3 this reduces to
+    ``q`` and ``axis`` are (3, G) rows (l, u, z). The silhouette is offset by b = unit(axis x q)
+    (perpendicular to the axis and the view ray). With J the Jacobian of the film position,
+    J v = -(f/z) P v, P v = v_xy - q_xy v_z / z, the width across the projected axis is
+    d |J axis x J b| / |J axis|, and since the projected area of a parallelogram (a, b) at q is
+    f^2 |q . (a x b)| / z^3 this reduces to
 
         width = d f |axis x q| / (z^2 |P axis|)        (= d f / z on the optical axis).
     """
-    l, u, z = q.T
-    al, au, az = axis.T
+    l, u, z = q
+    al, au, az = axis
     cross_norm = np.sqrt((au * z - az * u) ** 2 + (az * l - al * z) ** 2 + (al * u - au * l) ** 2)
     projected = np.hypot(al - l * az / z, au - u * az / z)
-    return diameter * focal * cross_norm / (z * z * np.maximum(projected, 1e-300))
+    return diameter * focal * cross_norm / (z * z * np.maximum(projected, 1e-30))
 
 
 def capped_segments(groom: Groom):
-    """``groom.segments()`` with each strand's ends pushed out by pi/8 of the diameter.
+    """``groom.segments()`` (float32) with each strand's ends pushed out by pi/8 of the diameter.
 
     Mitsuba's linear curves end in round caps; half a disc of radius r has the area of the
     fibre's width 2 r times pi r / 4, so the end segments grow by that much.
@@ -132,30 +138,31 @@ def capped_segments(groom: Groom):
     first[1:] = strand[1:] != strand[:-1]
     last = np.ones(len(strand), bool)
     last[:-1] = strand[1:] != strand[:-1]
-    axis = (p1 - p0).astype(np.float64)
-    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-30)
-    p0 = p0 - np.where(first, np.pi / 8 * d0, 0.0)[:, None] * axis
-    p1 = p1 + np.where(last, np.pi / 8 * d1, 0.0)[:, None] * axis
-    return p0, p1, d0, d1, strand
+    axis = (p1 - p0).astype(np.float32)
+    axis /= np.maximum(np.sqrt(np.einsum("gk,gk->g", axis, axis)), np.float32(1e-30))[:, None]
+    p0 = p0 - (np.float32(np.pi / 8) * d0 * first)[:, None] * axis
+    p1 = p1 + (np.float32(np.pi / 8) * d1 * last)[:, None] * axis
+    return p0.astype(np.float32), p1.astype(np.float32), d0, d1, strand
 
 
-def film_strips(camera: Camera, groom: Groom, antialias: int) -> Strips:
-    """The groom's segments as strips in cell units, those in front of the camera and on the film."""
-    p0, p1, d0, d1, strand = capped_segments(groom)
+def film_strips(camera: Camera, segments: tuple, antialias: int) -> Strips:
+    """Segments ``(p0, p1, d0, d1, strand)`` as strips in cell units, those in front of the camera
+    and on the film."""
+    p0, p1, d0, d1, strand = segments
     q0, q1 = to_camera_space(camera, p0), to_camera_space(camera, p1)
     index = np.flatnonzero((q0[:, 2] > NEAR_CLIP) & (q1[:, 2] > NEAR_CLIP))
-    q0, q1 = q0[index], q1[index]
+    q0, q1 = np.ascontiguousarray(q0[index].T), np.ascontiguousarray(q1[index].T)  # rows l, u, z
     focal = focal_length(camera) * antialias
-    x0 = camera.width * antialias / 2.0 - focal * q0[:, 0] / q0[:, 2]
-    y0 = camera.height * antialias / 2.0 - focal * q0[:, 1] / q0[:, 2]
-    x1 = camera.width * antialias / 2.0 - focal * q1[:, 0] / q1[:, 2]
-    y1 = camera.height * antialias / 2.0 - focal * q1[:, 1] / q1[:, 2]
+    x0 = camera.width * antialias / 2.0 - focal * q0[0] / q0[2]
+    y0 = camera.height * antialias / 2.0 - focal * q0[1] / q0[2]
+    x1 = camera.width * antialias / 2.0 - focal * q1[0] / q1[2]
+    y1 = camera.height * antialias / 2.0 - focal * q1[1] / q1[2]
     axis = q1 - q0
-    ends = np.stack([
-        x0, y0, x1 - x0, y1 - y0,
-        silhouette_width(q0, axis, d0[index], focal), silhouette_width(q1, axis, d1[index], focal),
-        1.0 / q0[:, 2], 1.0 / q1[:, 2],
-    ]).astype(np.float32)
+    ends = np.empty((8, len(index)), np.float32)
+    ends[0], ends[1], ends[2], ends[3] = x0, y0, x1 - x0, y1 - y0
+    ends[4] = silhouette_width(q0, axis, d0[index], focal)
+    ends[5] = silhouette_width(q1, axis, d1[index], focal)
+    ends[6], ends[7] = 1.0 / q0[2], 1.0 / q1[2]
     strips = Strips(ends, strand[index], index.astype(np.int32))
     x_lo, y_lo, x_hi, y_hi = strips.box()
     on_film = (x_hi >= 0) & (y_hi >= 0) & (x_lo <= camera.width * antialias) & (y_lo <= camera.height * antialias)
@@ -325,18 +332,22 @@ class OcclusionBuffer:
     def __init__(self, film: Film):
         self.film = film
         self.log_t = np.zeros(film.n_cells, np.float64)
-        self.chunks: list[CellEntries] = []
-        self.committed_to = -np.inf
+        self.entries: list[CellEntries] = []
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # cell, log(1 - alpha), depth
 
     def add(self, entries: CellEntries) -> None:
-        self.chunks.append(entries)
+        self.entries.append(entries)
+        log_opacity = np.log1p(-np.minimum(entries.area.astype(np.float64), OPAQUE))
+        self._pending.append((entries.cell, log_opacity, entries.depth))
 
     def commit(self, depth: float) -> None:
-        for entries in self.chunks:
-            new = (entries.depth < depth) & (entries.depth >= self.committed_to)
-            alpha = np.minimum(entries.area[new], OPAQUE)
-            self.log_t += np.bincount(entries.cell[new], np.log1p(-alpha.astype(np.float64)), self.film.n_cells)
-        self.committed_to = depth
+        still = []
+        for cell, log_opacity, entry_depth in self._pending:
+            near = entry_depth < depth
+            np.add.at(self.log_t, cell[near], log_opacity[near])
+            if not near.all():
+                still.append((cell[~near], log_opacity[~near], entry_depth[~near]))
+        self._pending = still
 
     def pixel_maximum(self) -> np.ndarray:
         """Per pixel, the largest log transmittance of its cells, (H, W)."""
@@ -346,12 +357,17 @@ class OcclusionBuffer:
 
 def max_filter(image: np.ndarray, radius: int) -> np.ndarray:
     """Maximum over the (2 radius + 1)^2 window around each element of a 2D array (the window is
-    cut off at the edges)."""
-    low = np.iinfo(image.dtype).min if np.issubdtype(image.dtype, np.integer) else -np.inf
+    cut off at the edges); separable, one axis after the other."""
     for axis in (0, 1):
+        out = image.copy()
         size = image.shape[axis]
-        padded = np.pad(image, [(radius, radius) if a == axis else (0, 0) for a in (0, 1)], constant_values=low)
-        image = np.max([np.take(padded, np.arange(k, k + size), axis=axis) for k in range(2 * radius + 1)], axis=0)
+        for shift in range(1, min(radius, size - 1) + 1):
+            ahead = [slice(None)] * 2
+            behind = [slice(None)] * 2
+            ahead[axis], behind[axis] = slice(shift, None), slice(None, size - shift)
+            np.maximum(out[tuple(behind)], image[tuple(ahead)], out=out[tuple(behind)])
+            np.maximum(out[tuple(ahead)], image[tuple(behind)], out=out[tuple(ahead)])
+        image = out
     return image
 
 
@@ -415,15 +431,11 @@ def composite(cell: np.ndarray, alpha: np.ndarray) -> np.ndarray:
 
 
 def merge_runs(entries: CellEntries, starts: np.ndarray) -> CellEntries:
-    """Merge runs of entries (given by their ``starts``) into one: areas add, depth area-weighted."""
-    area = np.add.reduceat(entries.area.astype(np.float64), starts)
-    depth = np.add.reduceat(entries.area.astype(np.float64) * entries.depth, starts)
-    return CellEntries(
-        cell=entries.cell[starts],
-        depth=np.where(area > 0, depth / np.maximum(area, 1e-300), entries.depth[starts]).astype(np.float32),
-        area=area.astype(np.float32), strand=entries.strand[starts],
-        segment=entries.segment[starts], t=entries.t[starts],
-    )
+    """Merge runs of depth-sorted entries (given by their ``starts``) into their first: areas add."""
+    area = np.add.reduceat(entries.area, starts) if len(starts) else entries.area
+    merged = _take(entries, starts)
+    return CellEntries(cell=merged.cell, depth=merged.depth, area=area, strand=merged.strand,
+                       segment=merged.segment, t=merged.t)
 
 
 def merge_per_strand(pixel: np.ndarray, weight: np.ndarray, entries: CellEntries, n_strands: int,
@@ -468,10 +480,10 @@ def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None
     order = np.argsort(strips.nearest_depth, kind="stable")
     strips = strips.take(order)
     cells = cells_estimate(strips)
-    chunk_of = (np.cumsum(cells) - cells) // CELLS_PER_CHUNK
+    chunk_of = (np.cumsum(cells) - cells) // max(MIN_CELLS_PER_CHUNK, int(cells.sum()) // CHUNKS + 1)
     bounds = np.append(np.flatnonzero(np.diff(chunk_of)) + 1, len(cells))
     buffer = OcclusionBuffer(film)
-    log_cull = float(np.log(NEGLIGIBLE * min_weight * film.aa * film.aa))
+    log_cull = float(np.log(CULL * min_weight))  # a cell's weight is at most the transmittance in front
     culled = 0.0
     start = 0
     for k, end in enumerate(bounds):
@@ -485,7 +497,7 @@ def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None
         start = end
         if progress is not None:
             progress((k + 1) / len(bounds))
-    return concatenate_entries(buffer.chunks), culled / (film.aa * film.aa)
+    return concatenate_entries(buffer.entries), culled / (film.aa * film.aa)
 
 
 def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, progress=None) -> Fragments:
@@ -496,7 +508,8 @@ def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, p
     if not 1 <= antialias <= 8:
         raise InputError(f"antialias must be in 1..8, got {antialias}")
     film = Film(camera.width, camera.height, antialias)
-    strips = film_strips(camera, groom, antialias)
+    segments = capped_segments(groom)
+    strips = film_strips(camera, segments, antialias)
     entries, culled = visible_entries(strips, film, min_weight, progress)
     n_entries = len(entries.cell)
     if n_entries:
@@ -506,9 +519,9 @@ def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, p
     weight = composite(entries.cell, np.minimum(entries.area, 1.0)) / (antialias * antialias)
     pixel = entries.cell // (antialias * antialias)
     alpha = np.bincount(pixel, weights=weight, minlength=camera.width * camera.height)
-    kept = weight >= NEGLIGIBLE * min_weight
-    world = tuple(np.asarray(a, np.float32) for a in capped_segments(groom)[:4])
-    merged = merge_per_strand(pixel[kept], weight[kept], _take(entries, np.flatnonzero(kept)), groom.n_strands, world)
+    kept = weight >= NEGLIGIBLE * min_weight / (antialias * antialias)
+    merged = merge_per_strand(pixel[kept], weight[kept], _take(entries, np.flatnonzero(kept)), groom.n_strands,
+                              segments[:4])
     light = merged["weight"] < min_weight
     total = float(alpha.sum())
     dropped = float(merged["weight"][light].sum(dtype=np.float64)) + float(weight[~kept].sum())

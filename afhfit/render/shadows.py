@@ -2,13 +2,13 @@
 
 A light-space grid counts them. With ``w`` the light's travel direction and (U, V) across it,
 a point has grid coordinates (p . U, p . V) / h in cells and (p . w - z_0) / dz in depth bins
-(depth grows away from the light). Every segment deposits, in pieces at most ``PIECE_LENGTH``
-cells long, its projected fibre area
+(depth grows away from the light). Every segment deposits its projected fibre area
 
     d * l * sin(angle to the light) / h^2
 
-(the expected number of times a ray through the cell's column crosses it) into the cell and bin
-of each piece's centre. A cumulative sum along depth gives, per column, the fibres in front of
+(the expected number of times a ray through the cell's column crosses it) into the cells its
+projected axis crosses, each with its exact length l sin(angle) there, in the depth bin of the
+crossing's middle. A cumulative sum along depth gives, per column, the fibres in front of
 every bin boundary; a point's count interpolates it bilinearly across the light between column
 centres and linearly inside its depth bin.
 
@@ -29,9 +29,8 @@ import numpy as np
 from ..groom.strands import Groom
 from .fragments import max_filter
 
-PIECE_LENGTH = 0.5  # cells: each piece's area lands in the one cell holding its centre
 OWN_EXTENT = 4.0  # cells of fibre length either side of a fragment modelled as its own straight fibre
-PIECES_PER_CHUNK = 4_000_000  # pieces deposited at once
+COLUMNS_PER_CHUNK = 2_000_000  # grid columns walked at once
 CULL_RADIUS = 4  # cells: dilation of the deepest-lookup map for the segment-level test
 
 
@@ -56,18 +55,23 @@ class GridLayout:
     shape: tuple[int, int, int]
 
     def grid_coordinates(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world -> (N, 3) continuous (cells, cells, bins)."""
-        local = np.einsum("pj,kj->pk", np.asarray(points, np.float64), self.frame) - self.origin
-        return local / np.array([self.cell, self.cell, self.bin])
+        """(N, 3) world -> (3, N) float32 rows of continuous (cells, cells, bins)."""
+        return _rotate(points, self.frame, self.origin, np.array([self.cell, self.cell, self.bin]))
+
+
+def _rotate(points: np.ndarray, frame: np.ndarray, origin: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Rows ((p . frame_k) - origin_k) / scale_k of (N, 3) points, as (3, N) float32 (float64 sums)."""
+    x, y, z = (np.asarray(points[:, k], np.float64) for k in range(3))
+    return np.stack([((x * f[0] + y * f[1] + z * f[2]) - o) / s for f, o, s in zip(frame, origin, scale)]).astype(np.float32)
 
 
 def grid_layout(groom: Groom, direction: np.ndarray, resolution: int) -> GridLayout:
     """The groom's light-space bounding box in ``resolution`` cells across its larger side and
     ``resolution`` depth bins."""
     frame = light_frame(direction)
-    local = np.einsum("pj,kj->pk", groom.points.astype(np.float64), frame)
+    local = _rotate(groom.points, frame, np.zeros(3), np.ones(3))
     margin = float(groom.diameters.max())
-    lo, hi = local.min(axis=0) - margin, local.max(axis=0) + margin
+    lo, hi = local.min(axis=1) - margin, local.max(axis=1) + margin
     cell = max(hi[0] - lo[0], hi[1] - lo[1]) / resolution
     # a spare cell across the light: floor(coordinate) of every point is a valid index
     shape = (int((hi[0] - lo[0]) / cell) + 1, int((hi[1] - lo[1]) / cell) + 1, resolution)
@@ -84,22 +88,30 @@ class ShadowGrid:
     in_front: np.ndarray  # (n_u, n_v, n_z + 1) float32
 
 
+def segment_starts(groom: Groom) -> np.ndarray:
+    """The index of the first point of each of ``groom.segments()`` (every point but strand ends)."""
+    is_start = np.ones(groom.n_points, bool)
+    is_start[groom.offsets[1:] - 1] = False
+    return np.flatnonzero(is_start)
+
+
 def build_grid(groom: Groom, layout: GridLayout, deepest_needed: np.ndarray | None = None) -> ShadowGrid:
     """Deposit the segments' projected areas. With ``deepest_needed`` (n_u, n_v), the deepest bin
     any lookup reads around each column, segments entirely beyond it are left out."""
-    p0, p1, d0, d1, _ = groom.segments()
-    g0, g1 = layout.grid_coordinates(p0), layout.grid_coordinates(p1)
+    points = layout.grid_coordinates(groom.points)
+    first = segment_starts(groom)
     if deepest_needed is not None:
-        keep = np.flatnonzero(~beyond_lookups(g0, g1, deepest_needed))
-        g0, g1, d0, d1 = g0[keep], g1[keep], d0[keep], d1[keep]
-    ends = np.stack([*g0.T, *(g1 - g0).T, d0, d1 - d0]).astype(np.float32)  # u, v, k, du, dv, dk, d, dd
-    along = np.maximum(1, np.ceil(np.hypot(ends[3], ends[4]) / PIECE_LENGTH)).astype(np.int64)
-    density = np.zeros(int(np.prod(layout.shape)), np.float64)
-    chunk_of = (np.cumsum(along) - along) // PIECES_PER_CHUNK
-    bounds = np.concatenate([[0], np.flatnonzero(np.diff(chunk_of)) + 1, [len(along)]])
+        first = first[~beyond_lookups(points[:, first], points[:, first + 1], deepest_needed)]
+    g0, g1 = points[:, first], points[:, first + 1]
+    d0, d1 = groom.diameters[first], groom.diameters[first + 1]
+    ends = np.vstack([g0, g1 - g0, d0[None], (d1 - d0)[None]]).astype(np.float32)  # u, v, k, du, dv, dk, d, dd
+    columns = np.floor(np.maximum(np.abs(ends[3]), np.abs(ends[4]))).astype(np.int64) + 2
+    chunk_of = (np.cumsum(columns) - columns) // COLUMNS_PER_CHUNK
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(chunk_of)) + 1, [len(columns)]])
+    density = np.zeros(int(np.prod(layout.shape)), np.float32)
     for start, end in zip(bounds[:-1], bounds[1:]):
-        density += deposit_pieces(ends[:, start:end], along[start:end], layout.cell, layout.shape)
-    density = density.reshape(layout.shape).astype(np.float32)
+        deposit_lines(ends[:, start:end], layout.cell, layout.shape, density)
+    density = density.reshape(layout.shape)
     in_front = np.zeros(layout.shape[:2] + (layout.shape[2] + 1,), np.float32)
     np.cumsum(density, axis=2, out=in_front[:, :, 1:])
     return ShadowGrid(layout, density, in_front)
@@ -115,36 +127,65 @@ def deepest_lookup_bins(g: np.ndarray, shape: tuple[int, int, int]) -> np.ndarra
 
 
 def beyond_lookups(g0: np.ndarray, g1: np.ndarray, deepest: np.ndarray) -> np.ndarray:
-    """Segments whose every piece lies in a bin deeper than any lookup reading its column.
+    """Segments (ends as (3, G) grid-coordinate rows) lying, whole, in bins deeper than any lookup
+    reading their columns.
 
     Points every 2 r cells along a segment are within r cells of each of its points, so the
     deepest-needed map dilated by r, read at those points, bounds it along the whole segment.
     """
     dilated = max_filter(deepest, CULL_RADIUS)
-    u0, v0 = g0[:, 0].astype(np.float32), g0[:, 1].astype(np.float32)
-    du, dv = (g1[:, 0] - g0[:, 0]).astype(np.float32), (g1[:, 1] - g0[:, 1]).astype(np.float32)
+    du, dv = g1[0] - g0[0], g1[1] - g0[1]
     n = (np.ceil(np.hypot(du, dv) / (2 * CULL_RADIUS)) + 1).astype(np.int64)
     source = np.repeat(np.arange(len(n), dtype=np.int32), n)
     first = np.cumsum(n) - n
     tau = (np.arange(len(source), dtype=np.float32) - np.repeat(first, n)) / np.repeat(n - 1, n).astype(np.float32)
-    iu = np.floor(u0[source] + tau * du[source]).astype(np.int64)
-    iv = np.floor(v0[source] + tau * dv[source]).astype(np.int64)
+    iu = np.floor(g0[0, source] + tau * du[source]).astype(np.int64)
+    iv = np.floor(g0[1, source] + tau * dv[source]).astype(np.int64)
     needed = np.maximum.reduceat(dilated[iu, iv], first)
-    return np.floor(np.minimum(g0[:, 2], g1[:, 2])) > needed
+    return np.floor(np.minimum(g0[2], g1[2])) > needed
 
 
-def deposit_pieces(ends: np.ndarray, along: np.ndarray, cell: float, shape) -> np.ndarray:
-    """Cut segments (grid-coordinate rows as in :func:`build_grid`) into ``along`` pieces and bin
-    each piece's d * (projected length) / h^2 at its centre."""
-    per_piece = np.repeat(np.vstack([ends, (1.0 / along)[None].astype(np.float32)]), along, axis=1)
-    u, v, k, du, dv, dk, d, dd, step = per_piece
-    first = np.repeat((np.cumsum(along) - along).astype(np.int32), along)
-    tau = (np.arange(per_piece.shape[1], dtype=np.int32) - first + np.float32(0.5)) * step
-    flat = np.floor(u + tau * du).astype(np.int64) * shape[1] + np.floor(v + tau * dv).astype(np.int64)
-    flat = flat * shape[2] + np.minimum(np.floor(k + tau * dk), shape[2] - 1).astype(np.int64)
-    # diameter (world) * projected length (cells * h) / h^2 = d * length_cells / h
-    count = (d + tau * dd) * np.hypot(du, dv) * step / np.float32(cell)
-    return np.bincount(flat, count, int(np.prod(shape)))
+def deposit_lines(ends: np.ndarray, cell: float, shape, density: np.ndarray) -> None:
+    """Add each segment's d * (projected length) / h^2 to the flat float32 ``density`` of the cells
+    its projected axis crosses (rows of ``ends`` as in :func:`build_grid`), in the depth bin of
+    each crossing's middle.
+
+    The axis is walked along its major grid axis a, one column at a time; in a column it spans at
+    most two cells of the minor axis b (|db/da| <= 1), split where b crosses the cell edge, so each
+    column deposits twice (the second part often empty, of length 0).
+    """
+    u, v, k, du, dv, dk, d, dd = ends
+    steep = np.abs(dv) > np.abs(du)
+    a, b = np.where(steep, v, u), np.where(steep, u, v)
+    da, db = np.where(steep, dv, du), np.where(steep, du, dv)
+    flipped = da < 0
+    a, b = np.where(flipped, a + da, a), np.where(flipped, b + db, b)
+    da, db = np.abs(da), np.where(flipped, -db, db)
+    slope = np.where(da > 0, db / np.where(da > 0, da, 1), 0)
+    # along x = a - a_start the segment parameter is tau = tau0 + tau1 x, so the depth bin and the
+    # diameter are linear in x too
+    tau0, tau1 = flipped.astype(np.float32), np.where(flipped, -1, 1) / np.maximum(da, np.float32(1e-12))
+    minor_count = np.where(steep, shape[0], shape[1])
+    table = np.stack([a, b, slope, da, k + tau0 * dk, tau1 * dk, d + tau0 * dd, tau1 * dd,
+                      np.sqrt(1 + slope * slope) / np.float32(cell), steep, minor_count]).astype(np.float32)
+    first = np.floor(a).astype(np.int32)
+    n = np.floor(a + da).astype(np.int32) - first + 1
+    a, b, slope, da, k0, k1, d0, d1, per_x, steep, minor_count = np.repeat(table, n, axis=1)
+    col = np.repeat(first, n) + (np.arange(len(a), dtype=np.int32) - np.repeat(np.cumsum(n, dtype=np.int32) - n, n))
+    col = col.astype(np.float32)
+    x_lo, x_hi = np.maximum(col - a, 0), np.minimum(col + 1 - a, da)
+    row = np.floor(b + slope * np.where(slope >= 0, x_lo, x_hi))  # the lower of the two ends' rows
+    rising = slope >= 0
+    # where b crosses row + 1: rising, [x_lo, x_split] lies in row, then row + 1; falling, the reverse
+    x_split = np.clip((row + 1 - b) / np.where(rising, np.maximum(slope, 1e-30), np.minimum(slope, -1e-30)), x_lo, x_hi)
+    beyond = np.minimum(row + 1, minor_count - 1)  # an empty part may name the row past the edge
+    steep = steep > 0
+    for start, end, minor in ((x_lo, x_split, np.where(rising, row, beyond)), (x_split, x_hi, np.where(rising, beyond, row))):
+        middle = 0.5 * (start + end)
+        column = np.where(steep, minor * shape[1] + col, col * shape[1] + minor).astype(np.int32)
+        depth_bin = np.minimum(np.floor(k0 + k1 * middle), shape[2] - 1).astype(np.int32)
+        count = (d0 + d1 * middle) * (end - start) * per_x  # d * length / h: per unit x, sqrt(1 + slope^2) cells
+        np.add.at(density, column * shape[2] + depth_bin, count)  # float32 into float32: numpy's fast path
 
 
 def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: np.ndarray,
@@ -152,7 +193,7 @@ def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: 
     """Fibres between each point and the light travelling along ``direction``, each point's own
     fibre (through it with ``tangent`` and ``diameter``) excluded; (F,) float32, >= 0."""
     layout = grid_layout(groom, direction, resolution)
-    g = layout.grid_coordinates(position)
+    g = layout.grid_coordinates(position).T.astype(np.float64)
     grid = build_grid(groom, layout, deepest_lookup_bins(g, layout.shape))
     return look_up_counts(grid, g, tangent, diameter)
 
@@ -161,12 +202,12 @@ def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diamete
     """The grid's count at grid coordinates ``g`` (F, 3) minus the own fibre's share, clamped at 0.
 
     count = sum over the 4 columns c around g of bilinear weight_c (in_front_c[k] + f density_c[k]
-    - (d / h) own_c), with k the bin holding g, f its fraction in it and own_c the cells of
-    projected length that the fragment's own fibre, a straight line through it, has in column c,
-    each weighted like the lookup (1 in bins before k, f in bin k, 0 after). Along the line
-    g(s) = g + s t_cells (s: world length, |s| <= OWN_EXTENT h) the projected length grows by
-    sin(angle to the light) per unit s, so own_c = sin / h * (measure of the s in the column's
-    square with depth before bin k + f * measure with depth in bin k).
+    - own_c), with k the bin holding g and f its fraction in it. The own fibre is the straight line
+    g + s t_cells (s: world length, |s| <= OWN_EXTENT h), which the grid holds as it holds every
+    fibre: d / h per cell of projected length (sin(angle to the light) per unit s) crossed in a
+    column, in the bin of the crossing's middle. So own_c = d / h * sin / h * (s_out - s_in) * w,
+    with [s_in, s_out] the line's stretch inside column c and w = 1, f or 0 as the bin of its
+    middle is before, equal to or after k.
     """
     layout = grid.layout
     n_u, n_v, n_z = layout.shape
@@ -175,9 +216,6 @@ def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diamete
     t_light = np.einsum("fj,kj->fk", np.asarray(tangent, np.float64), layout.frame)
     t_cells = t_light / np.array([layout.cell, layout.cell, layout.bin])  # grid units per world length
     reach = OWN_EXTENT * layout.cell
-    # where along the own line its depth is before bin k, and inside bin k
-    before = _interval_where(g[:, 2], t_cells[:, 2], -np.inf, k)
-    within = _interval_where(g[:, 2], t_cells[:, 2], k, k + 1.0)
     own_scale = np.hypot(t_light[:, 0], t_light[:, 1]) / layout.cell * diameter / layout.cell
     corner_u, corner_v = np.floor(g[:, 0] - 0.5), np.floor(g[:, 1] - 0.5)
     frac_u, frac_v = g[:, 0] - 0.5 - corner_u, g[:, 1] - 0.5 - corner_v
@@ -192,9 +230,11 @@ def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diamete
             inside = (cu >= 0) & (cu < n_u) & (cv >= 0) & (cv < n_v)
             iu, iv = np.where(inside, cu, 0).astype(np.int64), np.where(inside, cv, 0).astype(np.int64)
             looked_up = grid.in_front[iu, iv, ki] + in_bin * grid.density[iu, iv, ki]
-            s_lo = np.clip(np.maximum(columns_u[a][0], columns_v[b][0]), -reach, reach)
-            s_hi = np.clip(np.minimum(columns_u[a][1], columns_v[b][1]), s_lo, reach)  # empty: s_hi = s_lo
-            own = own_scale * (_overlap(s_lo, s_hi, *before) + in_bin * _overlap(s_lo, s_hi, *within))
+            s_in = np.clip(np.maximum(columns_u[a][0], columns_v[b][0]), -reach, reach)
+            s_out = np.clip(np.minimum(columns_u[a][1], columns_v[b][1]), s_in, reach)  # empty: s_out = s_in
+            middle_bin = np.floor(g[:, 2] + 0.5 * (s_in + s_out) * t_cells[:, 2])
+            share = np.where(middle_bin < k, 1.0, np.where(middle_bin == k, in_bin, 0.0))
+            own = own_scale * (s_out - s_in) * share
             count += np.where(inside, weight * (looked_up - own), 0.0)
     return np.maximum(count, 0.0).astype(np.float32)
 
@@ -208,8 +248,3 @@ def _interval_where(x0, rate, lo, hi):
         enter = np.where(moving, np.minimum(a, b), np.where(still_inside, -np.inf, np.inf))
         leave = np.where(moving, np.maximum(a, b), np.where(still_inside, np.inf, -np.inf))
     return enter, leave
-
-
-def _overlap(lo, hi, enter, leave):
-    """Length of the finite interval [lo, hi] inside [enter, leave]."""
-    return np.maximum(0.0, np.minimum(hi, leave) - np.maximum(lo, enter))
