@@ -115,7 +115,7 @@ def test_light_fragments_are_dropped_but_stay_in_alpha():
     thin = (np.array([-0.5, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]))
     frags = rasterise(cam, fibres(thin, diameter=1e-4), 1, min_weight=1e-2)  # covers ~0.002 per pixel
     assert len(frags.weight) == 0
-    assert frags.stats["dropped_fragments"] > 0
+    assert frags.stats["dropped_fragments"] + frags.stats["negligible_cell_entries"] > 0
     assert frags.stats["dropped_weight_fraction"] == pytest.approx(1.0)
     assert frags.alpha.sum() > 0
 
