@@ -30,6 +30,12 @@ def ms_part(shader, p, g):
     return shader.multiple_scattering(p, g)
 
 
+@eqx.filter_jit
+def radiance_and_gradient(p, g):
+    shader = afc.AFCShader()
+    return jax.value_and_grad(lambda q: jnp.sum(shader.radiance(q, g)))(p)
+
+
 # ---------------------------------------------------------------- single scattering
 
 
@@ -298,7 +304,7 @@ def test_absorption_free_limits_stay_finite():
     p = params(r_intensity=0.0, trt_intensity=0.0, tt_color=white, tt_azimuthal_width=0.5, tt_intensity=5.0)
     shader = afc.AFCShader()
     g = geometry(jnp.array([0.1, 1.2]), jnp.array([-0.1, 0.3]), jnp.array([3.1, 0.2]), jnp.array([1e4, 3.0]))
-    value, grads = jax.value_and_grad(lambda q: jnp.sum(shader.radiance(q, g)))(p)
+    value, grads = radiance_and_gradient(p, g)
     assert np.isfinite(value)
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(grads))
 
@@ -316,12 +322,6 @@ controls = st.fixed_dictionaries({
     "back_width": st.floats(0, 20), "back_shift": st.floats(-20, 20),
 })
 angles = st.floats(-89.9, 89.9).map(lambda d: d * DEG)
-
-
-@eqx.filter_jit
-def radiance_and_gradient(p, g):
-    shader = afc.AFCShader()
-    return jax.value_and_grad(lambda q: jnp.sum(shader.radiance(q, g)))(p)
 
 
 @settings(max_examples=40, deadline=None)
@@ -351,8 +351,8 @@ def test_gradients_match_finite_differences():
     with jax.enable_x64(True):
         p = in_float64(params(glint_intensity=1.0, glint_width=8.0, back_width=3.0))
         g = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), g)
-        loss = lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3]))
-        grads = jax.grad(loss)(p)
+        loss = eqx.filter_jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])))
+        grads = eqx.filter_jit(jax.grad(loss))(p)
         leaves, treedef = jax.tree_util.tree_flatten(p)
         grad_leaves = jax.tree_util.tree_leaves(grads)
         for k, (leaf, grad) in enumerate(zip(leaves, grad_leaves)):
