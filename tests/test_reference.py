@@ -16,6 +16,14 @@ SIZE = 32
 HALF_WIDTH = 5.0 * np.tan(np.radians(15.0))  # camera at distance 5, horizontal fov 30 degrees
 
 
+@pytest.fixture(autouse=True)
+def curve_files_in_tmp(tmp_path, monkeypatch):
+    """Keep the tests' linearcurve files out of the shared cache."""
+    import afhfit.reference.mitsuba
+
+    monkeypatch.setattr(afhfit.reference.mitsuba, "CURVE_CACHE", tmp_path / "curves")
+
+
 def make_scene(direction=(0.0, -0.2, -1.0)):
     return scene_from_dict({
         "camera": {"origin": [0, 0, 5], "target": [0, 0, 0], "up": [0, 1, 0], "fov": 30.0,
