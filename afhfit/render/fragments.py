@@ -44,7 +44,7 @@ from ..groom.strands import Groom
 from ..scene import Camera
 from .camera import NEAR_CLIP, focal_length, to_camera_space
 
-CHUNKS = 128  # the segments are rasterised in this many chunks, front to back ...
+CHUNKS = 256  # the segments are rasterised in this many chunks, front to back ...
 MIN_CELLS_PER_CHUNK = 200_000  # ... of at least this many (estimated) cells
 OPAQUE = 1.0 - 1e-9  # alpha clamp so that log(1 - alpha) stays finite
 # Cell weights below NEGLIGIBLE * min_weight are dropped before merging into fragments: a fragment
@@ -219,11 +219,35 @@ def _mean_clip(u0: np.ndarray, u1: np.ndarray) -> np.ndarray:
     return np.where(moving, (h1 - h0) / np.where(moving, step, 1), np.clip(0.5 * (u0 + u1), 0, 1))
 
 
-def cover_cells(strips: Strips):
-    """Every cell a strip's ribbon covers, with the exact area (module docstring).
+@dataclass(frozen=True)
+class Occlusion:
+    """What is known in front of a chunk: per pixel, the largest log transmittance of any cell
+    within CULL_RADIUS pixels (``dilated``, (H, W)), and the log threshold below which cells are
+    culled."""
 
-    Returns (col, row, area, tau, source): ``tau`` the film parameter of the covered part's middle
-    along the original (unflipped) strip, ``source`` the strip's index.
+    dilated: np.ndarray
+    aa: int
+    log_cull: float
+
+    def bound(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The dilated log transmittance at film positions (cell units)."""
+        height, width = self.dilated.shape
+        col = np.clip(np.floor(x / self.aa), 0, width - 1).astype(np.int64)
+        row = np.clip(np.floor(y / self.aa), 0, height - 1).astype(np.int64)
+        return self.dilated[row, col]
+
+
+def cover_cells(strips: Strips, occlusion: Occlusion):
+    """Every cell a strip's ribbon covers, with the exact area (module docstring), but for the
+    columns that lie where ``occlusion`` says the transmittance in front is below its threshold.
+
+    A column's cells are within 1 + half-thickness cells of its middle axis point, so within
+    CULL_RADIUS pixels when the half-thickness is at most CULL_RADIUS * aa - 1 cells: the dilated
+    map read there bounds the transmittance over the whole column.
+
+    Returns (col, row, area, tau, source, culled): ``tau`` the film parameter of the covered
+    part's middle along the original (unflipped) strip, ``source`` the strip's index, ``culled``
+    the bound (cells) on the weight of the culled columns.
     """
     r = ribbons(strips)
     first = np.floor(r.a).astype(np.int64)
@@ -237,9 +261,15 @@ def cover_cells(strips: Strips):
     half_lo = r.half[0, s] + (r.half[1, s] - r.half[0, s]) * along_lo * fraction
     half_hi = r.half[0, s] + (r.half[1, s] - r.half[0, s]) * along_hi * fraction
     axis_lo, axis_hi = r.b[s] + r.slope[s] * along_lo, r.b[s] + r.slope[s] * along_hi
+    major_mid, minor_mid = 0.5 * (lo + hi), 0.5 * (axis_lo + axis_hi)
+    steep = r.steep[s]
+    bound = occlusion.bound(np.where(steep, minor_mid, major_mid), np.where(steep, major_mid, minor_mid))
+    hidden = (bound < occlusion.log_cull) & (np.maximum(half_lo, half_hi) <= CULL_RADIUS * occlusion.aa - 1)
+    column_area = (hi - lo) * (half_lo + half_hi)
+    culled = float(np.sum(column_area[hidden] * np.exp(bound[hidden]), dtype=np.float64))
     bottom = np.floor(np.minimum(axis_lo - half_lo, axis_hi - half_hi))
     n_rows = (np.floor(np.maximum(axis_lo + half_lo, axis_hi + half_hi)) - bottom + 1).astype(np.int64)
-    n_rows[hi <= lo] = 0  # the end column of a strip ending exactly on a cell edge
+    n_rows[(hi <= lo) | hidden] = 0  # (an end column of a strip ending exactly on a cell edge is empty)
     k = np.repeat(np.arange(len(n_rows), dtype=np.int32), n_rows)
     row = bottom[k] + (np.arange(len(k)) - np.repeat(np.cumsum(n_rows) - n_rows, n_rows)).astype(np.float32)
     top_lo, top_hi = axis_lo[k] + half_lo[k] - row, axis_hi[k] + half_hi[k] - row
@@ -248,9 +278,8 @@ def cover_cells(strips: Strips):
     source = s[k]
     tau = (0.5 * (along_lo + along_hi) * fraction)[k]
     tau = np.where(r.flipped[source], 1 - tau, tau)
-    steep = r.steep[source]
     major, minor = col[k], row
-    return np.where(steep, minor, major), np.where(steep, major, minor), area, tau, source
+    return np.where(steep[k], minor, major), np.where(steep[k], major, minor), area, tau, source, culled
 
 
 @dataclass(frozen=True)
@@ -286,19 +315,19 @@ class Film:
         return np.where(inside, pixel * (self.aa * self.aa) + sub, 0), inside
 
 
-def rasterise_strips(strips: Strips, film: Film, log_t_front: np.ndarray, log_cull: float):
+def rasterise_strips(strips: Strips, film: Film, log_t_front: np.ndarray, occlusion: Occlusion):
     """Cover the strips' cells, cull the occluded ones, and make cell entries.
 
     As 1/z is linear on the film, an entry at film parameter tau has depth 1/(1/z(tau)) and lies at
     ``t = tau (1/z1) / (1/z(tau))`` along the 3D segment. Returns the entries and the culled
     weight bound (sum of area * transmittance, in cells).
     """
-    col, row, area, tau, source = cover_cells(strips)
+    col, row, area, tau, source, culled = cover_cells(strips, occlusion)
     cell, inside = film.cells(col, row)
     log_t = log_t_front[cell]
     covered = inside & (area > 0)
-    visible = covered & (log_t >= log_cull)
-    culled = float(np.sum(area[covered & ~visible] * np.exp(log_t[covered & ~visible]), dtype=np.float64))
+    visible = covered & (log_t >= occlusion.log_cull)
+    culled += float(np.sum(area[covered & ~visible] * np.exp(log_t[covered & ~visible]), dtype=np.float64))
     keep = np.flatnonzero(visible)
     s, tau = source[keep], tau[keep]
     iz0, iz1 = strips.ends[6, s], strips.ends[7, s]
@@ -352,7 +381,11 @@ class OcclusionBuffer:
     def pixel_maximum(self) -> np.ndarray:
         """Per pixel, the largest log transmittance of its cells, (H, W)."""
         film = self.film
-        return self.log_t.reshape(film.height, film.width, film.aa * film.aa).max(axis=2)
+        per_cell = self.log_t.reshape(film.height, film.width, film.aa * film.aa)
+        result = per_cell[:, :, 0].copy()
+        for k in range(1, film.aa * film.aa):  # (a loop of maxima beats a reduction over a short axis)
+            np.maximum(result, per_cell[:, :, k], out=result)
+        return result
 
 
 def max_filter(image: np.ndarray, radius: int) -> np.ndarray:
@@ -371,7 +404,7 @@ def max_filter(image: np.ndarray, radius: int) -> np.ndarray:
     return image
 
 
-def occluded_strips(strips: Strips, buffer: OcclusionBuffer, log_cull: float) -> tuple[np.ndarray, np.ndarray]:
+def occluded_strips(strips: Strips, occlusion: Occlusion) -> tuple[np.ndarray, np.ndarray]:
     """Which strips lie, whole, where the transmittance in front is below the culling threshold.
 
     With points every r pixels along a strip (ends included), every cell its ribbon covers is
@@ -379,18 +412,16 @@ def occluded_strips(strips: Strips, buffer: OcclusionBuffer, log_cull: float) ->
     transmittance dilated by r pixels, read at those points, bounds it under the whole ribbon.
     Returns the mask and that bound (log).
     """
-    film = buffer.film
-    dilated = max_filter(buffer.pixel_maximum(), CULL_RADIUS)
+    aa = occlusion.aa
     x, y, dx, dy, w0, w1 = strips.ends[:6]
-    n = (np.ceil(strips.length / (CULL_RADIUS * film.aa)) + 1).astype(np.int64)
+    n = (np.ceil(strips.length / (CULL_RADIUS * aa)) + 1).astype(np.int64)
     source = np.repeat(np.arange(len(n)), n)
     first = np.repeat(np.cumsum(n) - n, n)
     tau = (np.arange(len(source)) - first) / np.repeat(n - 1, n).astype(np.float32)
-    col = np.clip(np.floor((x[source] + tau * dx[source]) / film.aa), 0, film.width - 1).astype(np.int64)
-    row = np.clip(np.floor((y[source] + tau * dy[source]) / film.aa), 0, film.height - 1).astype(np.int64)
-    bound = np.maximum.reduceat(dilated[row, col], np.cumsum(n) - n) if len(n) else np.zeros(0)
-    narrow = np.maximum(w0, w1) <= CULL_RADIUS * film.aa
-    return narrow & (bound < log_cull), bound
+    samples = occlusion.bound(x[source] + tau * dx[source], y[source] + tau * dy[source])
+    bound = np.maximum.reduceat(samples, np.cumsum(n) - n) if len(n) else np.zeros(0)
+    narrow = np.maximum(w0, w1) <= CULL_RADIUS * aa
+    return narrow & (bound < occlusion.log_cull), bound
 
 
 def sort_order(key: np.ndarray, key_bound: int) -> np.ndarray:
@@ -430,36 +461,54 @@ def composite(cell: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return alpha * np.exp(before - np.repeat(before[starts], np.diff(np.append(starts, len(cell)))))
 
 
-def merge_runs(entries: CellEntries, starts: np.ndarray) -> CellEntries:
-    """Merge runs of depth-sorted entries (given by their ``starts``) into their first: areas add."""
-    area = np.add.reduceat(entries.area, starts) if len(starts) else entries.area
-    merged = _take(entries, starts)
-    return CellEntries(cell=merged.cell, depth=merged.depth, area=area, strand=merged.strand,
-                       segment=merged.segment, t=merged.t)
+@dataclass(frozen=True)
+class CellWeights:
+    """The composited cells: per strand and cell, its weight (fraction of the pixel) and where
+    on which segment it is (``source``: index of an entry it was merged from)."""
+
+    pixel: np.ndarray  # int64
+    strand: np.ndarray  # int32
+    weight: np.ndarray  # float64, pixel units
+    source: np.ndarray  # int64
 
 
-def merge_per_strand(pixel: np.ndarray, weight: np.ndarray, entries: CellEntries, n_strands: int,
-                     world: tuple) -> dict:
-    """One fragment per (pixel, strand): weights add; position, tangent, diameter weight-averaged."""
+def composite_entries(entries: CellEntries, film: Film) -> CellWeights:
+    """Sort the entries by cell and depth, merge a strand's entries adjacent in depth (one fibre
+    covers the cell once, without occluding itself), and composite front to back."""
+    order = depth_order(entries, film.n_cells) if len(entries.cell) else np.zeros(0, np.int64)
+    cell, strand = entries.cell[order], entries.strand[order]
+    starts = _run_starts(cell, strand)
+    area = np.add.reduceat(entries.area[order], starts) if len(starts) else entries.area[:0]
+    weight = composite(cell[starts], np.minimum(area, 1.0)) / (film.aa * film.aa)
+    return CellWeights(cell[starts] // (film.aa * film.aa), strand[starts], weight, order[starts])
+
+
+def merge_per_strand(cells: CellWeights, entries: CellEntries, n_strands: int, world: tuple) -> dict:
+    """One fragment per (pixel, strand): weights add; position, tangent, diameter weight-averaged.
+
+    ``world`` = (p0, p1, d0, d1) of the segments the entries' ``segment`` indexes.
+    """
     p0, p1, d0, d1 = world
-    order = sort_order(pixel * n_strands + entries.strand, (int(pixel.max(initial=0)) + 1) * n_strands)
-    pixel, weight = pixel[order], weight[order]
-    seg, t, strand = entries.segment[order], entries.t[order][:, None], entries.strand[order]
-    axis = p1[seg] - p0[seg]
-    tangent = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-30)
+    order = sort_order(cells.pixel * n_strands + cells.strand, (int(cells.pixel.max(initial=0)) + 1) * n_strands)
+    pixel, strand, weight = cells.pixel[order], cells.strand[order], cells.weight[order]
+    source = cells.source[order]
+    seg, t = entries.segment[source], entries.t[source][:, None]
+    table = np.hstack([p0, p1 - p0, d0[:, None], (d1 - d0)[:, None]])[seg]  # one gather of rows
+    axis = table[:, 3:6]
+    tangent = axis / np.maximum(np.sqrt(np.einsum("fk,fk->f", axis, axis)), 1e-30)[:, None]
     starts = _run_starts(pixel, strand)
     total = np.add.reduceat(weight, starts) if len(starts) else weight[:0]
-    share = (weight / np.repeat(total, np.diff(np.append(starts, len(weight)))))[:, None]
+    share = (weight / np.repeat(total, np.diff(np.append(starts, len(weight)))))[:, None].astype(np.float32)
     mean_tangent = _sum_runs(share * tangent, starts)
-    norm = np.linalg.norm(mean_tangent, axis=1, keepdims=True)
+    norm = np.sqrt(np.einsum("fk,fk->f", mean_tangent, mean_tangent))[:, None]
     # a strand folding back inside one pixel: keep a real tangent rather than a near-zero mean
     mean_tangent = np.where(norm > 1e-3, mean_tangent / np.maximum(norm, 1e-30), tangent[starts])
     return {
         "pixel": pixel[starts].astype(np.int32),
         "weight": total.astype(np.float32),
         "tangent": mean_tangent.astype(np.float32),
-        "position": _sum_runs(share * (p0[seg] + t * axis), starts).astype(np.float32),
-        "diameter": _sum_runs(share[:, 0] * (d0[seg] + t[:, 0] * (d1[seg] - d0[seg])), starts).astype(np.float32),
+        "position": _sum_runs(share * (table[:, :3] + t * axis), starts).astype(np.float32),
+        "diameter": _sum_runs(share[:, 0] * (table[:, 6] + t[:, 0] * table[:, 7]), starts).astype(np.float32),
         "strand_id": strand[starts].astype(np.int32),
     }
 
@@ -489,9 +538,10 @@ def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None
     for k, end in enumerate(bounds):
         chunk = strips.take(slice(start, end))
         buffer.commit(float(chunk.nearest_depth[0]) if end > start else np.inf)
-        hidden, log_t = occluded_strips(chunk, buffer, log_cull)
+        occlusion = Occlusion(max_filter(buffer.pixel_maximum(), CULL_RADIUS), film.aa, log_cull)
+        hidden, log_t = occluded_strips(chunk, occlusion)
         culled += float(np.sum(chunk.area()[hidden] * np.exp(log_t[hidden]), dtype=np.float64))
-        entries, culled_cells = rasterise_strips(chunk.take(np.flatnonzero(~hidden)), film, buffer.log_t, log_cull)
+        entries, culled_cells = rasterise_strips(chunk.take(np.flatnonzero(~hidden)), film, buffer.log_t, occlusion)
         buffer.add(entries)
         culled += culled_cells
         start = end
@@ -511,25 +561,18 @@ def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, p
     segments = capped_segments(groom)
     strips = film_strips(camera, segments, antialias)
     entries, culled = visible_entries(strips, film, min_weight, progress)
-    n_entries = len(entries.cell)
-    if n_entries:
-        entries = _take(entries, depth_order(entries, film.n_cells))
-    # a strand's pieces in one cell, now adjacent in depth, cover it together (no self-occlusion)
-    entries = merge_runs(entries, _run_starts(entries.cell, entries.strand)) if n_entries else entries
-    weight = composite(entries.cell, np.minimum(entries.area, 1.0)) / (antialias * antialias)
-    pixel = entries.cell // (antialias * antialias)
-    alpha = np.bincount(pixel, weights=weight, minlength=camera.width * camera.height)
-    kept = weight >= NEGLIGIBLE * min_weight / (antialias * antialias)
-    merged = merge_per_strand(pixel[kept], weight[kept], _take(entries, np.flatnonzero(kept)), groom.n_strands,
-                              segments[:4])
+    cells = composite_entries(entries, film)
+    alpha = np.bincount(cells.pixel, weights=cells.weight, minlength=camera.width * camera.height)
+    kept = cells.weight >= NEGLIGIBLE * min_weight / (antialias * antialias)
+    merged = merge_per_strand(_take(cells, kept), entries, groom.n_strands, segments[:4])
     light = merged["weight"] < min_weight
     total = float(alpha.sum())
-    dropped = float(merged["weight"][light].sum(dtype=np.float64)) + float(weight[~kept].sum())
+    dropped = float(merged["weight"][light].sum(dtype=np.float64)) + float(cells.weight[~kept].sum())
     covered = int(np.count_nonzero(alpha > 0))
     fragments = {key: value[~light] for key, value in merged.items()}
     stats = {
         "strips": len(strips.strand),
-        "cell_entries": n_entries,
+        "cell_entries": len(entries.cell),
         "fragments": int(len(fragments["weight"])),
         "dropped_fragments": int(np.count_nonzero(light)),
         "negligible_cell_entries": int(np.count_nonzero(~kept)),
