@@ -1,8 +1,10 @@
 """Renderer benchmark: precompute and render times, fragment counts and memory for the 100k wig.
 
 For each film size and light count: ``prepare_scene`` (visibility, hair counts, angles; cache
-off) timed with its peak traced memory, then ``render_linear`` of the AFC shader, jitted, timed
-after its first (compiling) call. Prints a table and writes benchmarks/results/render.json.
+off) timed with its peak traced memory, then ``render_linear``, jitted, timed after its first
+(compiling) call, with two shaders: ``LobeCostShader`` (three Gaussian lobes, about thirty
+transcendental operations per fragment and light: the renderer's own cost) and the AFC shader
+with its default preset (the real one). Prints a table and writes benchmarks/results/render.json.
 
     .venv/bin/python benchmarks/bench_render.py [--sizes 256 512 1024] [--lights 1 8]
 
@@ -22,6 +24,7 @@ import tracemalloc
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from afhfit.groom.procedural import wig
@@ -29,6 +32,7 @@ from afhfit.io.presets import default_preset
 from afhfit.render import prepare_scene, render_linear
 from afhfit.scene import scene_from_dict
 from afhfit.shading import shader_for
+from afhfit.shading.base import AbstractShader
 
 RESULTS = Path(__file__).parent / "results" / "render.json"
 LIGHT_DIRECTIONS = [  # travel directions around the head: key, back, sides, top, three-quarters
@@ -36,6 +40,51 @@ LIGHT_DIRECTIONS = [  # travel directions around the head: key, back, sides, top
     [0.0, -1.0, -0.1], [0.6, -0.5, -0.6], [-0.6, 0.2, 0.7], [0.4, -0.8, 0.5],
 ]
 RENDER_REPEATS = 3
+
+
+class LobeCostShader(AbstractShader):
+    """Three longitudinal Gaussians times azimuthal terms, Fresnel-like powers, per-channel
+    attenuation by the hair count: about thirty transcendental operations per evaluation."""
+
+    name = "lobe-cost"
+
+    def single_scattering(self, params, geom):
+        theta_h = 0.5 * (geom.theta_i + geom.theta_r)
+        theta_d = 0.5 * (geom.theta_r - geom.theta_i)
+        total = 0.0
+        for shift, width, colour in params["lobes"]:
+            longitudinal = jnp.exp(-0.5 * ((theta_h - shift) / width) ** 2) / (width * jnp.sqrt(2 * jnp.pi))
+            azimuthal = jnp.cos(0.5 * geom.phi) ** 2 + jnp.exp(-((jnp.abs(geom.phi) - jnp.pi) ** 2) / 0.3)
+            fresnel = jnp.power(1 - jnp.abs(jnp.cos(theta_d)), 5.0)
+            total = total + (longitudinal * azimuthal * (0.04 + 0.96 * fresnel))[..., None] * colour
+        return total / jnp.cos(theta_d)[..., None] ** 2
+
+    def radiance(self, params, geom):
+        attenuation = jnp.exp(-params["absorption"] * geom.hair_count[..., None])
+        return self.single_scattering(params, geom) * jnp.cos(geom.theta_i)[..., None] * attenuation
+
+
+LOBE_PARAMS = {
+    "lobes": [(jnp.float32(-0.08), jnp.float32(0.1), jnp.array([1.0, 0.9, 0.8])),
+              (jnp.float32(0.04), jnp.float32(0.05), jnp.array([0.8, 0.5, 0.3])),
+              (jnp.float32(0.12), jnp.float32(0.2), jnp.array([0.6, 0.4, 0.2]))],
+    "absorption": jnp.array([0.2, 0.3, 0.5]),
+}
+
+
+def time_render(shader, params, prepared) -> tuple[float, float]:
+    """(median render time, compile time) of the jitted render_linear, seconds."""
+    render = jax.jit(render_linear, static_argnums=0)
+    start = time.perf_counter()
+    render(shader, params, prepared).block_until_ready()
+    first_call = time.perf_counter() - start
+    times = []
+    for _ in range(RENDER_REPEATS):
+        start = time.perf_counter()
+        render(shader, params, prepared).block_until_ready()
+        times.append(time.perf_counter() - start)
+    median = float(np.median(times))
+    return median, first_call - median
 
 
 def make_scene(size: int, n_lights: int):
@@ -57,17 +106,9 @@ def measure(groom, size: int, n_lights: int) -> dict:
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
 
+    render_s, compile_s = time_render(LobeCostShader(), LOBE_PARAMS, prepared)
     preset = default_preset("afc")
-    shader = shader_for(preset.shader, preset.params)
-    render = jax.jit(render_linear, static_argnums=0)
-    start = time.perf_counter()
-    render(shader, preset.params, prepared).block_until_ready()
-    first_call = time.perf_counter() - start
-    times = []
-    for _ in range(RENDER_REPEATS):
-        start = time.perf_counter()
-        render(shader, preset.params, prepared).block_until_ready()
-        times.append(time.perf_counter() - start)
+    afc_s, _ = time_render(shader_for(preset.shader, preset.params), preset.params, prepared)
     stats = prepared.stats
     return {
         "size": size, "lights": n_lights,
@@ -75,7 +116,7 @@ def measure(groom, size: int, n_lights: int) -> dict:
         "dropped_weight_fraction": stats["dropped_weight_fraction"], "culled_weight_bound": stats["culled_weight_bound"],
         "precompute_s": precompute, "fragments_s": stats["fragments_s"],
         "shadows_s": sum(v for k, v in stats.items() if k.startswith("shadows_s")),
-        "render_s": float(np.median(times)), "compile_s": first_call - float(np.median(times)),
+        "render_s": render_s, "compile_s": compile_s, "render_afc_s": afc_s,
         "precompute_peak_mb": traced_peak / 2**20,
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -87,7 +128,8 @@ COLUMNS = [  # (header, format, key)
     ("dropped", "{:>8.2%}", "dropped_weight_fraction"),
     ("precompute s", "{:>12.2f}", "precompute_s"), ("(visib. s", "{:>9.2f}", "fragments_s"),
     ("shadows s)", "{:>10.2f}", "shadows_s"), ("render s", "{:>8.3f}", "render_s"),
-    ("compile s", "{:>9.2f}", "compile_s"), ("peak MB", "{:>8.0f}", "precompute_peak_mb"),
+    ("compile s", "{:>9.2f}", "compile_s"), ("AFC render s", "{:>12.3f}", "render_afc_s"),
+    ("peak MB", "{:>8.0f}", "precompute_peak_mb"),
     ("max RSS MB", "{:>10.0f}", "max_rss_mb"),
 ]
 

@@ -52,7 +52,7 @@ OPAQUE = 1.0 - 1e-9  # alpha clamp so that log(1 - alpha) stays finite
 # one built from such entries alone would weigh less than min_weight and be dropped anyway.
 NEGLIGIBLE = 0.5
 CULL = 0.05  # cells where the transmittance in front is below CULL * min_weight are not rasterised
-CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment-level occlusion test
+CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment and column tests
 
 
 @dataclass(frozen=True)
@@ -173,9 +173,9 @@ def film_strips(camera: Camera, segments: tuple, antialias: int) -> Strips:
 class Ribbons:
     """Strips in (major, minor) film axes, oriented so that the major coordinate grows.
 
-    ``start`` (a, b), ``span`` da >= 0, ``slope`` db/da in [-1, 1], minor half-thickness at both
-    ends ``half`` (2, G) (the perpendicular half-width stretched by sqrt(1 + slope^2)); ``steep``:
-    the major axis is y; ``flipped``: start and end were swapped.
+    Start (``a``, ``b``), ``span`` da >= 0, ``slope`` db/da in [-1, 1], minor half-thickness at
+    both ends ``half`` (2, G) (the perpendicular half-width stretched by sqrt(1 + slope^2));
+    ``steep``: the major axis is y; ``flipped``: start and end were swapped.
     """
 
     a: np.ndarray
@@ -188,6 +188,7 @@ class Ribbons:
 
 
 def ribbons(strips: Strips) -> Ribbons:
+    """The strips in their major and minor axes (:class:`Ribbons`)."""
     x, y, dx, dy, w0, w1 = strips.ends[:6]
     steep = np.abs(dy) > np.abs(dx)
     a, b = np.where(steep, y, x), np.where(steep, x, y)

@@ -13,8 +13,9 @@ every bin boundary; a point's count interpolates it bilinearly across the light 
 centres and linearly inside its depth bin.
 
 The fragment's own fibre must not count. Modelled as a straight line through the fragment, its
-share of the lookup is computed exactly (the same deposit density d/h per cell of projected
-length, the same bilinear and in-bin weights) and subtracted; the count is clamped at zero.
+share of the lookup is computed as the grid holds it (d/h per cell of projected length crossed,
+in the bin of the crossing's middle, read with the same bilinear and in-bin weights) and
+subtracted; the count is clamped at zero.
 
 Only what a lookup reads is deposited: segments lying, whole, deeper than every lookup point
 around their columns are left out (they cannot be between any of those points and the light).
@@ -29,7 +30,7 @@ import numpy as np
 from ..groom.strands import Groom
 from .fragments import max_filter
 
-OWN_EXTENT = 4.0  # cells of fibre length either side of a fragment modelled as its own straight fibre
+OWN_EXTENT = 4.0  # the own fibre is straight for this many cell sizes of length either side
 COLUMNS_PER_CHUNK = 2_000_000  # grid columns walked at once
 CULL_RADIUS = 4  # cells: dilation of the deepest-lookup map for the segment-level test
 
