@@ -81,12 +81,13 @@ def grid_layout(groom: Groom, direction: np.ndarray, resolution: int) -> GridLay
 
 @dataclass(frozen=True)
 class ShadowGrid:
-    """``density[u, v, k]``: fibres deposited in depth bin k of column (u, v); ``in_front[u, v, k]``:
-    their sum over the bins before k (k = 0 .. n_z)."""
+    """``density[k, u, v]``: fibres deposited in depth bin k of column (u, v); ``in_front[k, u, v]``:
+    their sum over the bins before k (k = 0 .. n_z). Depth is the slowest axis: a fibre moves
+    across the light much more than along it, so its deposits stay close in memory."""
 
     layout: GridLayout
-    density: np.ndarray  # (n_u, n_v, n_z) float32
-    in_front: np.ndarray  # (n_u, n_v, n_z + 1) float32
+    density: np.ndarray  # (n_z, n_u, n_v) float32
+    in_front: np.ndarray  # (n_z + 1, n_u, n_v) float32
 
 
 def segment_starts(groom: Groom) -> np.ndarray:
@@ -112,9 +113,10 @@ def build_grid(groom: Groom, layout: GridLayout, deepest_needed: np.ndarray | No
     density = np.zeros(int(np.prod(layout.shape)), np.float32)
     for start, end in zip(bounds[:-1], bounds[1:]):
         deposit_lines(ends[:, start:end], layout.cell, layout.shape, density)
-    density = density.reshape(layout.shape)
-    in_front = np.zeros(layout.shape[:2] + (layout.shape[2] + 1,), np.float32)
-    np.cumsum(density, axis=2, out=in_front[:, :, 1:])
+    n_u, n_v, n_z = layout.shape
+    density = density.reshape(n_z, n_u, n_v)
+    in_front = np.zeros((n_z + 1, n_u, n_v), np.float32)
+    np.cumsum(density, axis=0, out=in_front[1:])
     return ShadowGrid(layout, density, in_front)
 
 
@@ -147,9 +149,9 @@ def beyond_lookups(g0: np.ndarray, g1: np.ndarray, deepest: np.ndarray) -> np.nd
 
 
 def deposit_lines(ends: np.ndarray, cell: float, shape, density: np.ndarray) -> None:
-    """Add each segment's d * (projected length) / h^2 to the flat float32 ``density`` of the cells
-    its projected axis crosses (rows of ``ends`` as in :func:`build_grid`), in the depth bin of
-    each crossing's middle.
+    """Add each segment's d * (projected length) / h^2 to the flat (k, u, v) float32 ``density``
+    of the cells its projected axis crosses (rows of ``ends`` as in :func:`build_grid`), in the
+    depth bin of each crossing's middle.
 
     The axis is walked along its major grid axis a, one column at a time; in a column it spans at
     most two cells of the minor axis b (|db/da| <= 1), split where b crosses the cell edge, so each
@@ -186,7 +188,8 @@ def deposit_lines(ends: np.ndarray, cell: float, shape, density: np.ndarray) -> 
         column = np.where(steep, minor * shape[1] + col, col * shape[1] + minor).astype(np.int32)
         depth_bin = np.minimum(np.floor(k0 + k1 * middle), shape[2] - 1).astype(np.int32)
         count = (d0 + d1 * middle) * (end - start) * per_x  # d * length / h: per unit x, sqrt(1 + slope^2) cells
-        np.add.at(density, column * shape[2] + depth_bin, count)  # float32 into float32: numpy's fast path
+        flat = depth_bin * np.int32(shape[0] * shape[1]) + column  # layout (k, u, v)
+        np.add.at(density, flat, count)  # float32 into float32: numpy's fast path
 
 
 def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: np.ndarray,
@@ -230,7 +233,7 @@ def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diamete
             weight = (frac_u if a else 1 - frac_u) * (frac_v if b else 1 - frac_v)
             inside = (cu >= 0) & (cu < n_u) & (cv >= 0) & (cv < n_v)
             iu, iv = np.where(inside, cu, 0).astype(np.int64), np.where(inside, cv, 0).astype(np.int64)
-            looked_up = grid.in_front[iu, iv, ki] + in_bin * grid.density[iu, iv, ki]
+            looked_up = grid.in_front[ki, iu, iv] + in_bin * grid.density[ki, iu, iv]
             s_in = np.clip(np.maximum(columns_u[a][0], columns_v[b][0]), -reach, reach)
             s_out = np.clip(np.minimum(columns_u[a][1], columns_v[b][1]), s_in, reach)  # empty: s_out = s_in
             middle_bin = np.floor(g[:, 2] + 0.5 * (s_in + s_out) * t_cells[:, 2])
