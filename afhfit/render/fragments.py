@@ -554,7 +554,12 @@ def visible_entries(strips: Strips, film: Film, min_weight: float, progress=None
 def rasterise(camera: Camera, groom: Groom, antialias: int, min_weight: float, progress=None) -> Fragments:
     """The weighted fragments of ``groom`` seen by ``camera`` (module docstring for the maths).
 
-    ``progress(done_fraction)`` is called after each chunk of segments.
+    ``progress(done_fraction)`` is called after each chunk of segments. The stats: ``fragments``
+    kept; ``dropped_fragments`` (lighter than ``min_weight``) and ``negligible_cell_entries``
+    (cells dropped before merging) with their total ``dropped_weight`` (pixels);
+    ``culled_weight_bound``, at most what the culled cells would have added; and
+    ``dropped_weight_fraction`` = (dropped + culled bound) / total coverage, at most what the image
+    loses.
     """
     if not 1 <= antialias <= 8:
         raise InputError(f"antialias must be in 1..8, got {antialias}")

@@ -26,7 +26,11 @@ def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: in
 
 
 def render_linear(shader, params, prepared: PreparedScene) -> jax.Array:
-    """Linear RGB images (L, H, W, 3) float32 of the prepared lights; differentiable in ``params``."""
+    """Linear RGB images (L, H, W, 3) float32 of the prepared lights; differentiable in ``params``.
+
+    ``prepared`` comes from :func:`prepare_scene`, whose fragment axis is a multiple of the local
+    device count (shard_map splits it evenly).
+    """
     n_pixels = prepared.width * prepared.height
     devices = jax.local_devices()
     if len(devices) > 1:
