@@ -197,7 +197,7 @@ def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: 
     """Fibres between each point and the light travelling along ``direction``, each point's own
     fibre (through it with ``tangent`` and ``diameter``) excluded; (F,) float32, >= 0."""
     layout = grid_layout(groom, direction, resolution)
-    g = layout.grid_coordinates(position).T.astype(np.float64)
+    g = layout.grid_coordinates(position).T
     grid = build_grid(groom, layout, deepest_lookup_bins(g, layout.shape))
     return look_up_counts(grid, g, tangent, diameter)
 
@@ -217,16 +217,16 @@ def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diamete
     n_u, n_v, n_z = layout.shape
     k = np.clip(np.floor(g[:, 2]), 0, n_z - 1)
     in_bin = np.clip(g[:, 2] - k, 0.0, 1.0)
-    t_light = np.einsum("fj,kj->fk", np.asarray(tangent, np.float64), layout.frame)
-    t_cells = t_light / np.array([layout.cell, layout.cell, layout.bin])  # grid units per world length
-    reach = OWN_EXTENT * layout.cell
+    t_light = _rotate(tangent, layout.frame, np.zeros(3), np.ones(3)).T
+    t_cells = t_light / np.array([layout.cell, layout.cell, layout.bin], np.float32)  # grid units per world length
+    reach = np.float32(OWN_EXTENT * layout.cell)
     own_scale = np.hypot(t_light[:, 0], t_light[:, 1]) / layout.cell * diameter / layout.cell
     corner_u, corner_v = np.floor(g[:, 0] - 0.5), np.floor(g[:, 1] - 0.5)
     frac_u, frac_v = g[:, 0] - 0.5 - corner_u, g[:, 1] - 0.5 - corner_v
     columns_u = [_interval_where(g[:, 0], t_cells[:, 0], corner_u + a, corner_u + a + 1.0) for a in (0, 1)]
     columns_v = [_interval_where(g[:, 1], t_cells[:, 1], corner_v + b, corner_v + b + 1.0) for b in (0, 1)]
     ki = k.astype(np.int64)
-    count = np.zeros(len(g))
+    count = np.zeros(len(g), np.float32)
     for a in (0, 1):
         for b in (0, 1):
             cu, cv = corner_u + a, corner_v + b
