@@ -69,7 +69,7 @@ def products(values: dict) -> dict:
 def test_fit_recovers_known_controls_from_the_default_start():
     truth = afc.params_from_values(TRUTH, "truth")
     data = fit_data_module.FitData(synthetic_split(truth, seed=0), synthetic_split(truth, seed=1))
-    settings = FitSettings(levels=1, max_steps=60, heldout_every=0.0)
+    settings = FitSettings(levels=1, max_steps=60, rtol=1e-5, atol=1e-8, heldout_every=0.0)
     result = fit_data(data, "afc", afc.params_from_values({}, "start"), settings, ("lm",), progress=None)
 
     for light in result.report["lights"]:

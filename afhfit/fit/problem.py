@@ -17,6 +17,7 @@ the same point and minimise the same loss:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
@@ -29,13 +30,37 @@ from .. import render as rendering
 from ..shading import shader_for
 from .data import FitData, Split
 from .params import Parametrisation, free_controls, parametrisation, scaled_brightness
-from .residuals import Residuals, brightness_ratio, relative_rmse, residual_data, residual_function, stage_weights
+from .residuals import (
+    ResidualFunctions,
+    Residuals,
+    brightness_ratio,
+    fragments_in,
+    relative_rmse,
+    residual_data,
+    residual_functions,
+    sample_blocks,
+    stage_weights,
+)
 from .settings import FitSettings
 
+def render_images(shader, params, prepared) -> jnp.ndarray:
+    """(L, H, W, 3) linear images of a prepared scene, compiled once per shader configuration
+    and scene shape (not once per set of light names or preparation timings)."""
+    return _render_images(shader, params, canonical(prepared))
+
+
 @eqx.filter_jit
-def render_images(shader, params, prepared):
-    """(L, H, W, 3) linear images of a prepared scene; compiled once per shader configuration and scene shape."""
+def _render_images(shader, params, prepared):
     return rendering.render_linear(shader, params, prepared)
+
+
+def canonical(prepared):
+    """``prepared`` with its static labels (light names, statistics) made generic: two prepared
+    scenes of the same shapes then share every compiled function."""
+    if not hasattr(prepared, "stats_items"):
+        return prepared
+    names = tuple(str(k) for k in range(len(prepared.light_names)))
+    return dataclasses.replace(prepared, light_names=names, stats_items=())
 
 
 @dataclass(frozen=True)
@@ -43,7 +68,7 @@ class Problem:
     kind: str
     shader: object
     parametrisation: Parametrisation
-    residuals: Callable  # r(y, (data, weights))
+    residuals: ResidualFunctions  # r(y, (data, weights)) and its Jacobian
     normal_equations: Callable  # (y, args) -> (J^T J, |r|^2)
     data: Residuals
     stages: tuple[np.ndarray, ...]  # level weights per stage, coarse to fine
@@ -51,6 +76,7 @@ class Problem:
     start_scale: float  # brightness factor applied to the start preset
     unseen: tuple[str, ...]  # free controls frozen because the images do not depend on them
     fit_data: FitData
+    tracking: Split | None  # the heldout lights on the fit's pixel blocks: error against time, cheaply
 
     def params(self, y):
         return self.parametrisation.params(jnp.asarray(y))
@@ -62,18 +88,18 @@ class Problem:
         return np.asarray(render_images(self.shader, self.params(y), split.prepared))
 
     def split_error(self, y, split: Split) -> float:
-        """Mean over the split's lights of the relative RMSE (residuals.relative_rmse)."""
+        """Mean over the split's lights of the relative RMSE (residuals.relative_rmse) on its mask."""
         images = self.render(y, split)
         return float(np.mean([relative_rmse(images[k], split.references[k], split.mask[k]) for k in range(len(split.light_names))]))
 
 
-def normal_equations_function(residuals: Callable) -> Callable:
+def normal_equations_function(residuals: ResidualFunctions) -> Callable:
     """(y, args) -> (J^T J, |r|^2) with J = dr/dy, compiled once: used at the start (unseen
     controls) and at the solution (identifiability.py)."""
 
     @jax.jit
     def normal_equations(y, args):
-        jacobian, residual = jax.jacfwd(lambda y: (residuals(y, args),) * 2, has_aux=True)(y)
+        residual, jacobian = residuals.with_jacobian(y, args)
         return jacobian.T @ jacobian, jnp.sum(jnp.square(residual))
 
     return normal_equations
@@ -97,12 +123,14 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
     shader = shader_for(kind, start, free)
     scale = brightness_ratio(np.asarray(render_images(shader, start, train.prepared)), train.references, train.mask)
     start = scaled_brightness(start, scale)
-    residuals_data = residual_data(train.prepared, train.references, train.mask, settings.levels, settings.epsilon)
+    selection = sample_blocks(train.mask, 2 ** (settings.levels - 1), settings.pixels, settings.seed) if settings.pixels else None
+    residuals_data = residual_data(canonical(train.prepared), train.references, train.mask, settings.levels,
+                                   settings.epsilon, selection)
     stages = tuple(stage_weights(settings.levels))
     all_levels = (residuals_data, jnp.asarray(stages[-1]))
 
     par = parametrisation(start, free, shader)
-    residuals = residual_function(shader, par)
+    residuals = residual_functions(shader, par)
     normal_equations = normal_equations_function(residuals)
     hessian, _ = normal_equations(jnp.asarray(par.coordinates(start)), all_levels)
     unseen = unseen_controls(par, np.diag(np.asarray(hessian)))
@@ -110,7 +138,7 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
         free = free - unseen
         shader = shader_for(kind, start, free)
         par = parametrisation(start, free, shader)
-        residuals = residual_function(shader, par)
+        residuals = residual_functions(shader, par)
         normal_equations = normal_equations_function(residuals)
     return Problem(
         kind=kind,
@@ -124,4 +152,11 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
         start_scale=scale,
         unseen=tuple(sorted(unseen, key=list(par.slots).index)),
         fit_data=data,
+        tracking=data.heldout if data.heldout is None or selection is None else on_blocks(data.heldout, selection),
     )
+
+
+def on_blocks(split: Split, selection: np.ndarray) -> Split:
+    """``split`` restricted to the fit's pixel blocks (residuals.sample_blocks)."""
+    return Split(split.light_names, fragments_in(canonical(split.prepared), selection), split.references,
+                 split.mask & selection[None])

@@ -3,7 +3,9 @@
 Three errors per light, over the pixels that are hair in both images (residuals.hair_mask):
 
 - relative RMSE, sqrt(sum |render - reference|^2 / sum |reference|^2) in linear RGB: the
-  physical error, independent of exposure;
+  physical error, independent of exposure; also after 4 x 4 box-downsampling
+  (``relative_rmse_coarse``), which is much less sensitive to the reference's Monte Carlo noise
+  and to strands that are elsewhere in a groom that is only similar;
 - PSNR and SSIM (skimage.metrics) in display space: both images scaled so that the reference's
   99th percentile of the brightest channel over the hair is 1, clipped, sRGB encoded. That is what
   a person ranking renders against photographs compares (the paper's section 7.2); SSIM is taken
@@ -26,12 +28,13 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from ..errors import InputError
 from ..io.atomic import write_text_atomic
 from ..io.images import linear_to_srgb
-from .residuals import hair_mask, reference_coverage, relative_rmse
+from .residuals import box_downsample, hair_mask, reference_coverage, relative_rmse
 
 REPORT_FORMAT = "afhfit-fit-report"
 EVAL_FORMAT = "afhfit-eval-report"
 REPORT_VERSION = 1
 DISPLAY_PERCENTILE = 99.0
+COARSE_FACTOR = 4
 SPLITS = ("train", "heldout")
 
 
@@ -71,8 +74,11 @@ def light_scores(render: np.ndarray, reference: np.ndarray, mask: np.ndarray) ->
         if window >= 3
         else math.nan
     )
+    coarse = [box_downsample(np.asarray(x, np.float64)[None], COARSE_FACTOR)[0] for x in (render, reference)]
+    coarse_mask = box_downsample(mask[None, ..., None].astype(np.float64), COARSE_FACTOR)[0, ..., 0] >= 0.5
     return {
         "relative_rmse": relative_rmse(render, reference, mask),
+        "relative_rmse_coarse": relative_rmse(coarse[0], coarse[1], coarse_mask),
         "psnr": _number(psnr),
         "ssim": _number(ssim),
     }
@@ -98,7 +104,7 @@ def summary(lights: list[dict]) -> dict:
         rows = [row for row in lights if row["split"] == split]
         out[split] = {
             key: (float(np.mean(values)) if (values := [row[key] for row in rows if row[key] is not None]) else None)
-            for key in ("relative_rmse", "psnr", "ssim")
+            for key in ("relative_rmse", "relative_rmse_coarse", "psnr", "ssim")
         }
         out[split]["lights"] = len(rows)
     return out
@@ -114,19 +120,13 @@ def _cell(value, form: str) -> str:
 def format_table(lights: list[dict], summaries: dict) -> str:
     """Per-light errors, train then heldout, each split with its mean."""
     width = max([len(row["name"]) for row in lights] + [12])
-    lines = [f"{'light':<{width}}  {'split':<8} {'rel. RMSE':>10} {'PSNR dB':>8} {'SSIM':>7}"]
+    lines = [f"{'light':<{width}}  {'split':<8} {'rel. RMSE':>10} {'(4x4)':>8} {'PSNR dB':>8} {'SSIM':>7}"]
     for split in SPLITS:
         rows = [row for row in lights if row["split"] == split]
-        for row in rows:
+        for label, row in [(row["name"], row) for row in rows] + ([(f"{split} mean", summaries[split])] if rows else []):
             lines.append(
-                f"{row['name']:<{width}}  {split:<8} {_cell(row['relative_rmse'], '10.4f')} "
-                f"{_cell(row['psnr'], '8.2f')} {_cell(row['ssim'], '7.4f')}"
-            )
-        if rows:
-            mean = summaries[split]
-            lines.append(
-                f"{split + ' mean':<{width}}  {'':<8} {_cell(mean['relative_rmse'], '10.4f')} "
-                f"{_cell(mean['psnr'], '8.2f')} {_cell(mean['ssim'], '7.4f')}"
+                f"{label:<{width}}  {split if row in rows else '':<8} {_cell(row['relative_rmse'], '10.4f')} "
+                f"{_cell(row['relative_rmse_coarse'], '8.4f')} {_cell(row['psnr'], '8.2f')} {_cell(row['ssim'], '7.4f')}"
             )
     return "\n".join(lines)
 

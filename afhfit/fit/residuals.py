@@ -1,39 +1,58 @@
-"""What the fit minimises: masked log-radiance differences over an image pyramid of the train lights.
+"""What the fit minimises: masked square-root radiance differences over an image pyramid of the
+train lights.
 
 Space. A residual is, per masked pixel and channel,
 
-    r = log(eps + render) - log(eps + reference),
+    r = 2 (sqrt(eps + render) - sqrt(eps + reference)) / sqrt(m),
 
-which for small differences is (render - reference) / (eps + reference): a *relative* error where
-the reference is brighter than eps and an absolute one below it. A primary highlight ten times
-brighter than the hair's body then weighs like the body instead of a hundred times more (as it
-would in linear least squares), so the fit matches the colour and the shape of the dim
-multiple-scattering body as well as the highlights; eps keeps near-black pixels, where a path
-traced or photographed reference is mostly noise, from dominating. eps is
-``[fit] epsilon`` times the mean masked reference value of the train lights.
+m the mean masked reference value, which for small differences is
+(render - reference) / sqrt(m (eps + reference)): the error relative to the geometric mean of
+the pixel's brightness and the hair's. A primary highlight a hundred times brighter than the
+hair's body weighs ten times more than the body, not ten thousand times (linear least squares),
+so the fit matches the colour and the shape of the dim multiple-scattering body as well as the
+highlights. The square root is nearly the display encoding (sRGB is about x^(1/2.2)) in which
+report.py computes PSNR and SSIM, so the fit minimises roughly what a viewer compares; a log
+space (relative errors everywhere) would make overshoots cheap, costing only their logarithm.
+On the user-study references the two gave the same heldout error. eps (``[fit] epsilon`` times
+m, 0.01) keeps the slope finite at black pixels, where a path-traced or photographed reference is
+mostly noise.
 
 Mask. Only pixels that are hair in both images count: the reference's alpha >= 0.5 (or, for a
 reference without alpha, luminance above ``[fit] mask_threshold`` times its 99th percentile, in
 any train light) and the rendered coverage >= 0.5. A pixel where only one image has hair says
 something about the groom, not about the shading.
 
+Pixels. The fit compares a fixed random set of whole blocks (2^(levels-1) pixels square, mostly
+hair), about ``[fit] pixels`` pixels per light, and renders only the fragments inside them: the
+cost of an iteration then hardly grows with the image size, and a few thousand pixels per light
+determine a few dozen controls many times over. The report scores every hair pixel.
+
 Pyramid. Level k compares render and reference box-downsampled by 2^k (in linear radiance, then
-the log). Coarse levels see local averages, which agree even where the rendered groom is only
+encoded). Coarse levels see local averages, which agree even where the rendered groom is only
 similar to the photographed one (other strands in other pixels, the same look), and they have a
 wider basin of attraction; fine levels add the detail. The fit runs in stages from the coarsest
 level alone to all levels together (solve.py); every level is in one residual vector with a
-runtime weight per level, so the whole schedule is compiled once. Each level's residuals are
-divided by the square root of their count, so its share of the loss 0.5 |r|^2 is half its mean
-squared log error, whatever its resolution.
+runtime weight per level, so the whole schedule is compiled once. Level k's residuals are
+scaled by sqrt(N_finest / N_k), N the number of compared entries, so every level weighs as much
+as the finest: the loss 0.5 |r|^2 is half the sum of squared residuals over the finest level's
+entries, per level. (A sum, not a mean: Optimistix's Levenberg-Marquardt starts with a damping
+of 1 in these units, which is then small beside J^T J except along the directions the images
+hardly see, where it acts as a mild prior toward the start.)
 """
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import render as rendering
+from .jacobian import FragmentChunks, fragment_chunks, image_jacobian
 
 REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 COVERED = 0.5  # a pixel is hair when at least this much of it is covered
@@ -67,11 +86,28 @@ def hair_mask(coverage_reference: np.ndarray, coverage_render: np.ndarray) -> np
     return (coverage_reference >= COVERED) & (np.asarray(coverage_render)[None] >= COVERED)
 
 
-def log_epsilon(references: np.ndarray, mask: np.ndarray, epsilon: float) -> float:
-    """eps of the residual space: ``epsilon`` times the mean masked reference value."""
+class Space(eqx.Module):
+    """The residual space (module docstring): eps and the mean masked reference value m."""
+
+    eps: jnp.ndarray
+    mean: jnp.ndarray
+
+
+def residual_space(references: np.ndarray, mask: np.ndarray, epsilon: float) -> Space:
     values = references[mask]
     mean = float(values.mean()) if values.size else 0.0
-    return epsilon * mean if mean > 0 else epsilon
+    mean = mean if mean > 0 else 1.0
+    return Space(jnp.asarray(epsilon * mean, jnp.float32), jnp.asarray(mean, jnp.float32))
+
+
+def encode(x, space: Space):
+    """2 sqrt((eps + x) / m): residuals are differences of encoded values."""
+    return 2.0 * jnp.sqrt((space.eps + x) / space.mean)
+
+
+def encode_slope(x, space: Space):
+    """d encode / dx = 1 / sqrt(m (eps + x))."""
+    return jax.lax.rsqrt(space.mean * (space.eps + x))
 
 
 class Level(eqx.Module):
@@ -80,46 +116,103 @@ class Level(eqx.Module):
 
     factor: int = eqx.field(static=True)
     index: jnp.ndarray  # int32 (N,), flat indices into the downsampled render
-    log_reference: jnp.ndarray  # (N,), log(eps + downsampled reference)
+    target: jnp.ndarray  # (N,), the downsampled reference there, encoded
 
 
 class Residuals(eqx.Module):
     """The data of the residuals: what the solver's ``args`` hold (arrays only, nothing traced twice)."""
 
     prepared: object  # afhfit.render.PreparedScene of the train lights
+    chunks: FragmentChunks  # the same fragments in chunks, for the Jacobian (jacobian.py)
     levels: tuple[Level, ...]
-    eps: jnp.ndarray
+    space: Space
 
 
-def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, eps: float) -> Level:
+def sample_blocks(mask: np.ndarray, block: int, pixels: int, seed: int) -> np.ndarray:
+    """(H, W) bool: the pixels of a fixed random set of block x block blocks, each mostly hair
+    (in some light), about ``pixels`` pixels in all; every such block if ``pixels`` is 0 or
+    they hold fewer. Whole blocks, so that every pyramid level is exact inside the set."""
+    height, width = mask.shape[1:]
+    hair = box_downsample(mask.any(axis=0)[None, ..., None].astype(np.float32), block)[0, ..., 0] >= 0.5
+    candidates = np.flatnonzero(hair)
+    wanted = max(pixels // (block * block), 1)
+    if pixels and candidates.size > wanted:
+        candidates = np.sort(np.random.default_rng(seed).choice(candidates, wanted, replace=False))
+    chosen = np.zeros(hair.size, bool)
+    chosen[candidates] = True
+    selection = np.zeros((height, width), bool)
+    blocks = np.repeat(np.repeat(chosen.reshape(hair.shape), block, 0), block, 1)
+    selection[: blocks.shape[0], : blocks.shape[1]] = blocks
+    return selection
+
+
+def fragments_in(prepared, selection: np.ndarray):
+    """``prepared`` with only the fragments whose pixel is in ``selection`` (H, W): it renders
+    those pixels exactly (and the others dark) at a fraction of the cost."""
+    keep = np.flatnonzero(selection.reshape(-1)[np.asarray(prepared.pixel)])
+    subset = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[keep]), (prepared.pixel, prepared.weight, prepared.geometry))
+    return dataclasses.replace(prepared, pixel=subset[0], weight=subset[1], geometry=subset[2])
+
+
+def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: Space) -> Level:
     """Level ``factor``: coarse pixels whose blocks are mostly (>= half) masked."""
     coarse = box_downsample(references, factor)
     coarse_mask = box_downsample(mask[..., None].astype(np.float32), factor)[..., 0] >= 0.5
     channels_mask = np.broadcast_to(coarse_mask[..., None], coarse.shape)
     index = np.flatnonzero(channels_mask).astype(np.int32)
-    log_reference = np.log(eps + coarse.reshape(-1)[index]).astype(np.float32)
-    return Level(factor, jnp.asarray(index), jnp.asarray(log_reference))
+    target = encode(jnp.asarray(coarse.reshape(-1)[index]), space)
+    return Level(factor, jnp.asarray(index), target)
 
 
-def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: int, epsilon: float) -> Residuals:
+def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: int, epsilon: float,
+                  selection: np.ndarray | None = None) -> Residuals:
     """Everything the residuals need, computed once per scene: levels 1, 2, 4, ... 2^(levels-1),
-    coarsest first. ``references`` (L, H, W, 3) and ``mask`` (L, H, W) are the train lights'."""
-    eps = log_epsilon(references, mask, epsilon)
+    coarsest first. ``references`` (L, H, W, 3) and ``mask`` (L, H, W) are the train lights';
+    ``selection`` (sample_blocks) restricts the compared pixels, and the rendered fragments, to
+    a set of blocks."""
+    space = residual_space(references, mask, epsilon)
+    if selection is not None:
+        mask, prepared = mask & selection[None], fragments_in(prepared, selection)
     factors = [2**k for k in reversed(range(levels))]
-    built = tuple(pyramid_level(references, mask, f, eps) for f in factors)
-    return Residuals(prepared, built, jnp.asarray(eps, jnp.float32))
+    built = tuple(pyramid_level(references, mask, f, space) for f in factors)
+    return Residuals(prepared, fragment_chunks(prepared), built, space)
 
 
-def level_residuals(images, level: Level, eps):
-    """(log(eps + render) - log(eps + reference)) / sqrt(N) at one level's compared entries."""
-    values = box_downsample(images, level.factor).reshape(-1)[level.index]
-    count = max(int(level.index.shape[0]), 1)
-    return (jnp.log(eps + values) - level.log_reference) / np.sqrt(count)
+def level_values(images, level: Level):
+    """The compared entries of one level: images box-downsampled, then gathered. ``images`` is
+    (L, H, W, C) with C = 3 (images) or 3 n (their Jacobian, channel-major)."""
+    down = box_downsample(images, level.factor)
+    per_entry = down.shape[-1] // 3
+    return down.reshape(-1, per_entry)[level.index]
+
+
+def level_scale(data: Residuals, k: int) -> float:
+    """sqrt(N_finest / N_k): each level weighs as much as the finest, whatever its resolution."""
+    return float(np.sqrt(data.levels[-1].index.shape[0] / max(data.levels[k].index.shape[0], 1)))
 
 
 def pyramid_residuals(images, data: Residuals, weights):
-    """All levels' residuals in one vector, level k's times weights[k] (0 leaves it out)."""
-    parts = [weights[k] * level_residuals(images, level, data.eps) for k, level in enumerate(data.levels)]
+    """All levels' residuals in one vector: level k's encode(render) - encode(reference), times
+    level_scale and weights[k] (0 leaves it out)."""
+    parts = []
+    for k, level in enumerate(data.levels):
+        values = level_values(images, level)[:, 0]
+        parts.append((weights[k] * level_scale(data, k)) * (encode(values, data.space) - level.target))
+    return jnp.concatenate(parts)
+
+
+def pyramid_jacobian(images, image_jacobian, data: Residuals, weights):
+    """d(pyramid_residuals)/dy from the image Jacobian (L, H*W, 3, n): box-downsampling and the
+    gather are linear, then the chain rule through encode."""
+    lights, height, width = images.shape[:3]
+    n = image_jacobian.shape[-1]
+    as_image = image_jacobian.reshape(lights, height, width, 3 * n)
+    parts = []
+    for k, level in enumerate(data.levels):
+        values = level_values(images, level)[:, 0]
+        rows = level_values(as_image, level)  # (N, n)
+        scale = (weights[k] * level_scale(data, k)) * encode_slope(values, data.space)
+        parts.append(rows * scale[:, None])
     return jnp.concatenate(parts)
 
 
@@ -128,15 +221,44 @@ def stage_weights(levels: int) -> list[np.ndarray]:
     return [np.asarray([1.0 if k <= s else 0.0 for k in range(levels)], np.float32) for s in range(levels)]
 
 
-def residual_function(shader, parametrisation):
-    """r(y, (data, weights)): the residual vector at unconstrained parameters y."""
+@dataclass(frozen=True)
+class ResidualFunctions:
+    """r(y, args) for one shader and parametrisation, args = (Residuals, level weights).
 
-    def residuals(y, args):
+    ``value`` has a custom JVP, J t, with J from the chunked image Jacobian, so that
+    Gauss-Newton-type solvers (which linearise r and materialise J) never push n tangents
+    through the whole render at once; ``plain`` is the same function for reverse mode (the
+    gradient of 0.5 |r|^2 in one backward pass, for BFGS and Adam); ``with_jacobian`` gives
+    (r, J) directly.
+    """
+
+    value: Callable
+    plain: Callable
+    with_jacobian: Callable
+
+
+def residual_functions(shader, parametrisation) -> ResidualFunctions:
+    def plain(y, args):
         data, weights = args
         images = rendering.render_linear(shader, parametrisation.params(y), data.prepared)
         return pyramid_residuals(images, data, weights)
 
-    return residuals
+    def with_jacobian(y, args):
+        data, weights = args
+        images = rendering.render_linear(shader, parametrisation.params(y), data.prepared)
+        jacobian = image_jacobian(shader, parametrisation, y, data.chunks)
+        return pyramid_residuals(images, data, weights), pyramid_jacobian(images, jacobian, data, weights)
+
+    @jax.custom_jvp
+    def value(y, args):
+        return plain(y, args)
+
+    @value.defjvp
+    def value_jvp(primals, tangents):
+        residual, jacobian = with_jacobian(*primals)
+        return residual, jacobian @ tangents[0]
+
+    return ResidualFunctions(value, plain, with_jacobian)
 
 
 def brightness_ratio(images: np.ndarray, references: np.ndarray, mask: np.ndarray) -> float:

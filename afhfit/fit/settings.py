@@ -22,10 +22,11 @@ class FitSettings:
     freeze: tuple[str, ...] = ()  # controls kept at their start values, by preset name
     start: str | None = None  # a preset file (relative to the scene) to start from; default: shader defaults
     levels: int = 3  # image pyramid levels, each half the resolution of the one below
-    max_steps: int = 60  # solver iterations per pyramid stage
-    rtol: float = 1e-4  # stop a stage when steps and loss change less than this (relative)
+    pixels: int = 2048  # hair pixels per light that the fit compares (whole blocks, fixed at random); 0: all
+    max_steps: int = 40  # solver iterations per pyramid stage
+    rtol: float = 1e-3  # stop a stage when steps and loss change less than this (relative)
     atol: float = 1e-6
-    epsilon: float = 0.02  # log(eps + x) residuals: eps as a fraction of the mean reference value
+    epsilon: float = 0.01  # sqrt(eps + x) residuals: eps as a fraction of the mean reference value
     mask_threshold: float = 0.01  # references without alpha: hair where luminance > this x its 99th percentile
     restarts: int = 0  # extra random starts, compared on the coarsest level
     seed: int = 0  # for the restarts
@@ -44,6 +45,7 @@ def fit_settings(scene: Scene) -> FitSettings:
     _at_least(settings.levels, 1, f"{where}.levels")
     _at_least(settings.max_steps, 1, f"{where}.max_steps")
     _at_least(settings.restarts, 0, f"{where}.restarts")
+    _at_least(settings.pixels, 0, f"{where}.pixels")
     for key in ("rtol", "atol", "epsilon", "learning_rate"):
         if not getattr(settings, key) > 0:
             raise InputError(f"{where}.{key}: must be positive, got {getattr(settings, key)!r}")

@@ -57,11 +57,12 @@ def make_solver(name: str, settings: FitSettings):
     raise ValueError(f"unknown solver {name!r}")
 
 
-def objective(name: str, residuals: Callable) -> Callable:
-    """fn(y, args) -> (output, aux) as the solver wants it: r for least squares, 0.5 |r|^2 otherwise."""
+def objective(name: str, residuals) -> Callable:
+    """fn(y, args) -> (output, aux) as the solver wants it: r (with its chunked Jacobian) for
+    least squares, 0.5 |r|^2 (differentiated in reverse mode) for the minimisers."""
     if name in LEAST_SQUARES:
-        return lambda y, args: (residuals(y, args), None)
-    return lambda y, args: (0.5 * jnp.sum(jnp.square(residuals(y, args))), None)
+        return lambda y, args: (residuals.value(y, args), None)
+    return lambda y, args: (0.5 * jnp.sum(jnp.square(residuals.plain(y, args))), None)
 
 
 def accepted_point(y_before, y_after, state):
@@ -126,7 +127,7 @@ class CompiledSolver:
     compile_seconds: float
 
 
-def compile_solver(name: str, settings: FitSettings, residuals: Callable, y0, args) -> CompiledSolver:
+def compile_solver(name: str, settings: FitSettings, residuals, y0, args) -> CompiledSolver:
     """Build and compile (ahead of time, so that no iteration is timed with a compilation in it)
     the solver's init and step for residuals(y, args)."""
     solver = make_solver(name, settings)
@@ -269,8 +270,8 @@ def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -
     compiled = compile_solver(name, settings, problem.residuals, jnp.asarray(problem.y0), problem.args(0))
     trace = Trace(name, compile_seconds=compiled.compile_seconds)
     clock = SolverClock()
-    heldout_split = problem.fit_data.heldout
-    heldout = (lambda y: problem.split_error(y, heldout_split)) if heldout_split is not None else None
+    tracking = problem.tracking
+    heldout = (lambda y: problem.split_error(y, tracking)) if tracking is not None else None
     stages = len(problem.stages)
 
     def stage(index: int, y_start):

@@ -1,0 +1,102 @@
+"""The Jacobian of the rendered images with respect to y, computed over chunks of fragments.
+
+Every pixel is a sum over its fragments, image = sum_f weight_f E_l L_r(f, l) (render/shade.py),
+so the image Jacobian is the same sum of per-fragment Jacobians. Forward-mode autodiff of the
+whole render (jax.jacfwd, or Optimistix's linearise-then-materialise) carries n tangents through
+every (fragment, light) intermediate at once: at 256^2 (half a million fragments, 4 lights, 31
+coordinates) that is tens of GB. Here the fragments, sorted by pixel, are cut into chunks of
+CHUNK fragments; each chunk covers a window of consecutive pixels and is rendered by the
+renderer's own ``render_linear`` as a one-row image of that window, differentiated with
+jax.jacfwd (n tangents, vectorised), and added into the image Jacobian at the window's offset,
+inside one lax.scan. Peak memory is one chunk's tangents plus the (L, H*W, 3, n) result.
+
+The chunks' windows all have the same (static) width: the widest pixel span of any chunk.
+Padding fragments have weight 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import render as rendering
+
+CHUNK = 16384  # fragments per chunk: n x CHUNK x L x 3 floats of tangents at a time
+
+
+class FragmentChunks(eqx.Module):
+    """A prepared scene's fragments as (C, CHUNK) chunks, each with the first pixel of its window.
+
+    ``template`` is the prepared scene of one chunk (its window as a 1 x window image, no
+    background); the scan puts each chunk's arrays into it.
+    """
+
+    offset: jnp.ndarray  # (C,) int32, first pixel of each chunk's window
+    pixel: jnp.ndarray  # (C, CHUNK) int32, pixel within the window
+    weight: jnp.ndarray  # (C, CHUNK)
+    geometry: object  # ShadingGeometry, leaves (C, CHUNK, ...)
+    template: object  # PreparedScene of one chunk
+    pixels: int = eqx.field(static=True)  # H * W of the whole image
+
+
+def fragment_chunks(prepared, chunk: int = CHUNK) -> FragmentChunks:
+    """Cut ``prepared``'s fragments (sorted by pixel here) into chunks; computed once per scene."""
+    pixel = np.asarray(prepared.pixel)
+    order = np.argsort(pixel, kind="stable")
+    count = pixel.size
+    size = min(chunk, max(count, 1))
+    chunks = -(-count // size)
+    padded = chunks * size
+    pixels = prepared.width * prepared.height
+
+    def per_chunk(array, fill=None):
+        """(F, ...) -> (chunks, size, ...) in pixel order, padded with ``fill`` (None: the last row)."""
+        array = np.asarray(array)[order]
+        extra = padded - count
+        tail = np.repeat(array[-1:], extra, 0) if fill is None else np.full((extra,) + array.shape[1:], fill, array.dtype)
+        return np.concatenate([array, tail]).reshape((chunks, size) + array.shape[1:])
+
+    sorted_pixel = per_chunk(pixel)
+    first, last = sorted_pixel[:, 0], sorted_pixel[:, -1]
+    window = int(np.max(last - first)) + 1
+    offset = np.minimum(first, pixels - window).astype(np.int32)
+    local = (sorted_pixel - offset[:, None]).astype(np.int32)
+    weight = per_chunk(prepared.weight, 0.0)
+    geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(per_chunk(a)), prepared.geometry)
+    template = dataclasses.replace(
+        prepared,
+        pixel=jnp.asarray(local[0]),
+        weight=jnp.asarray(weight[0]),
+        geometry=jax.tree_util.tree_map(lambda a: a[0], geometry),
+        alpha=jnp.zeros((1, window), jnp.float32),
+        width=window,
+        height=1,
+        background=(0.0, 0.0, 0.0),
+    )
+    return FragmentChunks(jnp.asarray(offset), jnp.asarray(local), jnp.asarray(weight), geometry, template, pixels)
+
+
+def image_jacobian(shader, parametrisation, y, chunks: FragmentChunks) -> jnp.ndarray:
+    """d images / dy as (L, H*W, 3, n): the chunked sum described in the module docstring."""
+    n = y.shape[0]
+    lights = chunks.template.irradiance.shape[0]
+    window = chunks.template.width
+
+    def chunk_images(y, pixel, weight, geometry):
+        scene = dataclasses.replace(chunks.template, pixel=pixel, weight=weight, geometry=geometry)
+        return rendering.render_linear(shader, parametrisation.params(y), scene)[:, 0]  # (L, window, 3)
+
+    def add_chunk(total, xs):
+        offset, pixel, weight, geometry = xs
+        local = jax.jacfwd(chunk_images)(y, pixel, weight, geometry)  # (L, window, 3, n)
+        start = (0, offset, 0, 0)
+        window_total = jax.lax.dynamic_slice(total, start, (lights, window, 3, n))
+        return jax.lax.dynamic_update_slice(total, window_total + local, start), None
+
+    zeros = jnp.zeros((lights, chunks.pixels, 3, n), jnp.float32)
+    total, _ = jax.lax.scan(add_chunk, zeros, (chunks.offset, chunks.pixel, chunks.weight, chunks.geometry))
+    return total
