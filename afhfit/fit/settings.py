@@ -24,7 +24,7 @@ class FitSettings:
     levels: int = 3  # image pyramid levels, each half the resolution of the one below
     pixels: int = 2048  # hair pixels per light that the fit compares (whole blocks, fixed at random); 0: all
     max_steps: int = 40  # solver iterations per pyramid stage
-    rtol: float = 1e-3  # stop a stage when steps and loss change less than this (relative)
+    rtol: float = 1e-3  # stop a stage when the loss falls less than this (relative) in 5 iterations
     atol: float = 1e-6
     epsilon: float = 0.01  # sqrt(eps + x) residuals: eps as a fraction of the mean reference value
     mask_threshold: float = 0.01  # references without alpha: hair where luminance > this x its 99th percentile

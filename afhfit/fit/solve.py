@@ -166,6 +166,22 @@ class StageResult:
     interrupted: bool
 
 
+STALL_WINDOW = 5  # iterations over which a stage must still make progress
+
+
+def stalled(trace: Trace, stage: int, rtol: float) -> bool:
+    """The stage's loss fell by less than rtol (relative) over the last STALL_WINDOW iterations.
+
+    Optimistix's own test also asks the step in y to be small, which a fit to images that no
+    control set matches exactly (noise, another groom) meets only after many steps that each
+    gain almost nothing.
+    """
+    losses = [point["loss"] for point in trace.iterations if point["stage"] == stage]
+    if len(losses) <= STALL_WINDOW:
+        return False
+    return losses[-STALL_WINDOW - 1] - losses[-1] < rtol * abs(losses[-1])
+
+
 def run_stage(
     compiled: CompiledSolver,
     y0: np.ndarray,
@@ -178,8 +194,10 @@ def run_stage(
     heldout: Callable | None = None,
     heldout_every: float = 0.0,
     progress=sys.stderr,
+    rtol: float = 0.0,
 ) -> StageResult:
-    """Iterate one stage from y0 until the solver stops, max_steps, a non-finite loss or Ctrl-C."""
+    """Iterate one stage from y0 until the solver stops, the loss stalls (:func:`stalled`),
+    max_steps, a non-finite loss or Ctrl-C."""
     y = jnp.asarray(y0)
     best_y, best_loss, steps = np.asarray(y0), math.inf, 0
     previous = np.asarray(y0)
@@ -203,7 +221,7 @@ def run_stage(
                 print(progress_line(compiled.name, stage, stages, iteration, loss, step, clock.seconds), file=progress, flush=True)
             if heldout is not None and heldout_every > 0 and clock.seconds - clock.last_heldout >= heldout_every:
                 record_heldout(trace, heldout, best_y, clock, stage)
-            if bool(done):
+            if bool(done) or stalled(trace, stage, rtol):
                 break
     except KeyboardInterrupt:
         interrupted = True
@@ -277,7 +295,7 @@ def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -
     def stage(index: int, y_start):
         return run_stage(
             compiled, y_start, problem.args(index), settings.max_steps, index, stages, trace, clock,
-            heldout, settings.heldout_every, progress,
+            heldout, settings.heldout_every, progress, settings.rtol,
         )
 
     best, steps = None, 0
