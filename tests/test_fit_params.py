@@ -189,3 +189,24 @@ def test_solver_names():
     with pytest.raises(InputError, match="'cg'"):
         solver_names("lm,cg", FitSettings())
     assert math.isclose(fp.SHIFT_STEP_DEG, 2.0)
+
+
+# ---------------------------------------------------------------- identifiability
+
+
+def test_identifiability_of_a_linear_problem():
+    """r = J y - b: the standard errors are sqrt(s^2 diag((J^T J)^-1)), s^2 = |r|^2 / (m - n), and
+    a combination that J does not see (here c - d) is named as the loosest direction."""
+    from afhfit.fit.identifiability import identifiability
+
+    rng = np.random.default_rng(0)
+    jacobian = rng.normal(size=(40, 3))
+    jacobian = np.column_stack([jacobian, jacobian[:, 2]])  # d moves the image exactly as c does
+    hessian = jacobian.T @ jacobian
+    result = identifiability(hessian, 3.6, 40, ("a", "b", "c", "d"), np.eye(4), ("a", "b", "c", "d"))
+    expected = np.sqrt(3.6 / 36 * np.diag(np.linalg.inv(hessian[:2, :2] - np.outer(hessian[:2, 2], hessian[2, :2]) / hessian[2, 2])))
+    np.testing.assert_allclose([result["standard_errors"]["a"], result["standard_errors"]["b"]], expected, rtol=1e-6)
+    assert result["standard_errors"]["c"] is None and result["standard_errors"]["d"] is None
+    loosest = result["loosest_directions"][0]
+    assert loosest["unseen"] and set(loosest["coordinates"]) == {"c", "d"}
+    assert np.sign(loosest["coordinates"]["c"]) == -np.sign(loosest["coordinates"]["d"])

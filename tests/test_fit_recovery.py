@@ -6,6 +6,7 @@ images determine must come back.
 """
 
 import numpy as np
+import pytest
 
 import afhfit.render as rendering
 from afhfit.fit import data as fit_data_module
@@ -84,3 +85,42 @@ def test_fit_recovers_known_controls_from_the_default_start():
     loosest = set(identified["loosest_directions"][0]["coordinates"])
     assert loosest & {"r_color[level]", "tt_color[level]", "trt_color[level]", "glint_angle_range[max-min]"}
     assert result.report["solvers"][0]["iterations"] == result.report["iterations"]
+
+
+class InterruptAfter:
+    """A progress stream that raises KeyboardInterrupt (as Ctrl-C does) once, at its n-th line."""
+
+    def __init__(self, lines: int):
+        self.lines, self.seen = lines, 0
+
+    def write(self, text):
+        self.seen += text.count("\n")
+        if self.seen == self.lines and text.endswith("\n"):
+            raise KeyboardInterrupt
+
+    def flush(self):
+        pass
+
+
+def test_ctrl_c_stops_and_keeps_the_best_point_so_far():
+    truth = afc.params_from_values(TRUTH, "truth")
+    data = fit_data_module.FitData(synthetic_split(truth, seed=0), None)
+    settings = FitSettings(levels=2, max_steps=30, heldout_every=0.0)
+    result = fit_data(data, "afc", afc.params_from_values({}, "start"), settings, ("lm", "bfgs"),
+                      progress=InterruptAfter(4))
+    assert result.report["interrupted"]
+    assert [run.solver for run in result.runs] == ["lm"]  # nothing runs after Ctrl-C
+    trace = result.report["traces"][0]["iterations"]
+    assert len(trace) == 4 and result.report["loss"] == min(point["loss"] for point in trace)
+    assert result.report["loss"] <= trace[0]["loss"]
+
+
+@pytest.mark.parametrize("solver", ["bfgs", "adam", "dogleg"])
+def test_other_solvers_lower_the_loss(solver):
+    truth = afc.params_from_values(TRUTH, "truth")
+    data = fit_data_module.FitData(synthetic_split(truth, seed=0), None)
+    settings = FitSettings(levels=1, max_steps=8, heldout_every=0.0)
+    result = fit_data(data, "afc", afc.params_from_values({}, "start"), settings, (solver,), progress=None)
+    losses = [point["loss"] for point in result.report["traces"][0]["iterations"]]
+    assert result.report["solver"] == solver
+    assert min(losses) < 0.7 * losses[0], losses

@@ -22,6 +22,7 @@ import numpy as np
 
 RCOND = 1e-10
 LOADING = 0.25  # coordinates with a larger share of a direction are named
+LEAK = 1e-6  # a control's share of an unseen direction below this is rounding, not a dependence
 
 
 def gauss_newton_hessian(jacobian: np.ndarray) -> np.ndarray:
@@ -49,10 +50,12 @@ def identifiability(
     eigenvalues, eigenvectors = np.linalg.eigh(np.asarray(hessian, np.float64))
     largest = max(float(eigenvalues[-1]), 0.0)
     seen = eigenvalues > RCOND * largest if largest > 0 else np.zeros(n, bool)
-    inverse = np.where(seen, 1.0 / np.where(seen, eigenvalues, 1.0), np.inf)
     noise_variance = residual_sum_squares / max(residual_count - n, 1)
     g = np.asarray(value_jacobian, np.float64) @ eigenvectors  # G in the eigenbasis
-    covariance_diagonal = noise_variance * np.sum(np.where(np.abs(g) > 0, g**2 * inverse, 0.0), axis=1)
+    seen_part = np.sum(np.where(seen, g**2 / np.where(seen, eigenvalues, 1.0), 0.0), axis=1)
+    scale = np.linalg.norm(g, axis=1, keepdims=True)
+    along_unseen = np.any((np.abs(g) > LEAK * scale) & ~seen, axis=1)  # moves along a direction of no information
+    covariance_diagonal = np.where(along_unseen, np.inf, noise_variance * seen_part)
     errors = {name: _finite_or_none(np.sqrt(v)) for name, v in zip(value_names, covariance_diagonal)}
     loosest = [
         _direction(eigenvalues[k], eigenvectors[:, k], seen[k], coordinate_names, noise_variance)

@@ -44,7 +44,7 @@ the map is invertible and its derivative is not zero.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import equinox as eqx
@@ -432,12 +432,6 @@ class Parametrisation:
             slot = self.slots[name]
             parts.append(jnp.ravel(slot.get(params)) / slot.control.scale)
         return jnp.concatenate(parts) if parts else jnp.zeros(0)
-
-    def frozen_at(self, names, params=None) -> "Parametrisation":
-        """The same map with the blocks touching ``names`` frozen (at ``params``' values if given)."""
-        names = frozenset(names)
-        blocks = tuple(b for b in self.blocks if not names.intersection(b.controls))
-        return replace(self, base=self.base if params is None else params, blocks=blocks)
 
 
 def free_controls(params, freeze, where: str = "[fit].freeze") -> frozenset[str]:

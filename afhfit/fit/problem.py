@@ -57,8 +57,6 @@ def _render_images(shader, params, prepared):
 def canonical(prepared):
     """``prepared`` with its static labels (light names, statistics) made generic: two prepared
     scenes of the same shapes then share every compiled function."""
-    if not hasattr(prepared, "stats_items"):
-        return prepared
     names = tuple(str(k) for k in range(len(prepared.light_names)))
     return dataclasses.replace(prepared, light_names=names, stats_items=())
 

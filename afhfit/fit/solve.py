@@ -57,12 +57,17 @@ def make_solver(name: str, settings: FitSettings):
     raise ValueError(f"unknown solver {name!r}")
 
 
-def objective(name: str, residuals) -> Callable:
+def objective(name: str, residuals, loss_scale: float) -> Callable:
     """fn(y, args) -> (output, aux) as the solver wants it: r (with its chunked Jacobian) for
-    least squares, 0.5 |r|^2 (differentiated in reverse mode) for the minimisers."""
+    least squares, 0.5 |r|^2 / loss_scale (differentiated in reverse mode) for the minimisers.
+
+    The minimisers' first step is the gradient itself (BFGS starts from an identity Hessian), so
+    their loss is divided by the number of residuals: a mean, whose gradient is a step of a few
+    units of y rather than thousands.
+    """
     if name in LEAST_SQUARES:
         return lambda y, args: (residuals.value(y, args), None)
-    return lambda y, args: (0.5 * jnp.sum(jnp.square(residuals.plain(y, args))), None)
+    return lambda y, args: (0.5 * jnp.sum(jnp.square(residuals.plain(y, args))) / loss_scale, None)
 
 
 def accepted_point(y_before, y_after, state):
@@ -127,11 +132,13 @@ class CompiledSolver:
     compile_seconds: float
 
 
-def compile_solver(name: str, settings: FitSettings, residuals, y0, args) -> CompiledSolver:
+def compile_solver(name: str, settings: FitSettings, residuals, y0, args, loss_scale: float = 1.0) -> CompiledSolver:
     """Build and compile (ahead of time, so that no iteration is timed with a compilation in it)
-    the solver's init and step for residuals(y, args)."""
+    the solver's init and step for residuals(y, args); the step reports the loss 0.5 |r|^2
+    whatever the solver minimises (objective)."""
     solver = make_solver(name, settings)
-    fn = objective(name, residuals)
+    loss_scale = 1.0 if name in LEAST_SQUARES else float(loss_scale)
+    fn = objective(name, residuals, loss_scale)
     tags, options = frozenset(), {}
     started = time.perf_counter()
     f_struct, aux_struct = eqx.filter_eval_shape(fn, y0, args)
@@ -147,7 +154,7 @@ def compile_solver(name: str, settings: FitSettings, residuals, y0, args) -> Com
         done, result = solver.terminate(fn, y_next, args, options, state, tags)
         point, loss = accepted_point(y, y_next, state)
         done = done | (result != optx.RESULTS.successful)
-        return y_next, eqx.filter(state, eqx.is_array), done, point, loss
+        return y_next, eqx.filter(state, eqx.is_array), done, point, loss * loss_scale
 
     dynamic = eqx.filter(state, eqx.is_array)
     init_compiled = jax.jit(init).lower(y0, args).compile()
@@ -170,16 +177,18 @@ STALL_WINDOW = 5  # iterations over which a stage must still make progress
 
 
 def stalled(trace: Trace, stage: int, rtol: float) -> bool:
-    """The stage's loss fell by less than rtol (relative) over the last STALL_WINDOW iterations.
+    """The stage's loss fell by less than rtol (relative) over its last STALL_WINDOW accepted steps.
 
     Optimistix's own test also asks the step in y to be small, which a fit to images that no
     control set matches exactly (noise, another groom) meets only after many steps that each
-    gain almost nothing.
+    gain almost nothing. Rejected steps (a trust region or a line search trying again, the loss
+    unchanged) do not count.
     """
     losses = [point["loss"] for point in trace.iterations if point["stage"] == stage]
-    if len(losses) <= STALL_WINDOW:
+    accepted = [loss for k, loss in enumerate(losses) if k == 0 or loss != losses[k - 1]]
+    if len(accepted) <= STALL_WINDOW:
         return False
-    return losses[-STALL_WINDOW - 1] - losses[-1] < rtol * abs(losses[-1])
+    return accepted[-STALL_WINDOW - 1] - accepted[-1] < rtol * abs(accepted[-1])
 
 
 def run_stage(
@@ -285,7 +294,8 @@ def restart_points(y0: np.ndarray, restarts: int, seed: int) -> list[np.ndarray]
 def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -> Run:
     """Fit ``problem`` with solver ``name``: the coarsest stage from every start (restarts), the
     best of them through the finer stages. Ctrl-C stops it with the best point so far."""
-    compiled = compile_solver(name, settings, problem.residuals, jnp.asarray(problem.y0), problem.args(0))
+    compiled = compile_solver(name, settings, problem.residuals, jnp.asarray(problem.y0), problem.args(0),
+                              loss_scale=problem.data.levels[-1].index.shape[0])
     trace = Trace(name, compile_seconds=compiled.compile_seconds)
     clock = SolverClock()
     tracking = problem.tracking
