@@ -115,7 +115,7 @@ def test_ctrl_c_stops_and_keeps_the_best_point_so_far():
     assert result.report["loss"] <= trace[0]["loss"]
 
 
-@pytest.mark.parametrize("solver", ["bfgs", "adam", "dogleg"])
+@pytest.mark.parametrize("solver", ["gn", "dogleg", "bfgs", "adam"])
 def test_other_solvers_lower_the_loss(solver):
     truth = afc.params_from_values(TRUTH, "truth")
     data = fit_data_module.FitData(synthetic_split(truth, seed=0), None)
