@@ -214,9 +214,7 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
         f_scatter = f_scatter + color * intensity * m_g * fm / math.pi
     f_scatter = f_scatter * inv_cos2 / energy
     local = direct * 0.7 * f_back_direct
-    scattered = max(T_f - direct, 0) * 0.7 * (f_scatter + math.pi * 0.7 * f_back_scatter) if np.ndim(T_f) == 0 else (
-        np.maximum(T_f - direct, 0) * 0.7 * (f_scatter + math.pi * 0.7 * f_back_scatter)
-    )
+    scattered = np.maximum(T_f - direct, 0) * 0.7 * (f_scatter + math.pi * 0.7 * f_back_scatter)
     return (local + scattered) * math.cos(theta_i)
 
 
