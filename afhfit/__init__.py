@@ -82,4 +82,5 @@ def scattering(preset, theta_i, theta_r, phi):
 
     theta_i, theta_r, phi = jnp.broadcast_arrays(*(jnp.asarray(x, dtype=jnp.float32) for x in (theta_i, theta_r, phi)))
     shader = shader_for(preset.shader, preset.params)
-    return shader.single_scattering(preset.params, geometry(theta_i, theta_r, phi, 0.0, 0.5))
+    f = shader.single_scattering(preset.params, geometry(theta_i, theta_r, phi, 0.0, 0.5))
+    return jnp.moveaxis(f, 0, -1)  # the shaders compute channels first (shading/base.py)

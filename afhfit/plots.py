@@ -17,12 +17,18 @@ from matplotlib.figure import Figure
 
 from .errors import InputError
 from .io.atomic import atomic_output
+from .io.images import REC709_LUMINANCE
 from .shading import afc, geometry, shader_for
 
 LOBE_STYLE = {"r": ("R", "tab:blue"), "tt": ("TT", "tab:orange"), "trt": ("TRT", "tab:green")}
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709: one curve for an RGB function
+
 THETA_I_SAMPLES_DEG = (-40.0, 0.0, 40.0)
 HAIR_COUNTS = (0, 1, 2, 4)
+
+
+def luminance(rgb_channels_first) -> np.ndarray:
+    """Rec. 709 luminance of a shader's channels-first RGB (3, ...): one curve for an RGB function."""
+    return np.tensordot(REC709_LUMINANCE, np.asarray(rgb_channels_first), axes=1)
 
 
 def plot_lobes(preset, path: str | Path) -> None:
@@ -151,7 +157,7 @@ def draw_scattering_vs_theta_r(axes, preset) -> None:
     theta_i = np.radians(THETA_I_SAMPLES_DEG)
     phis = np.array([0.0, math.pi])
     geom = geometry(theta_i[:, None, None], theta_r[None, None, :], phis[None, :, None], 0.0, 0.5)
-    f = np.asarray(shader.single_scattering(preset.params, geom)) @ LUMINANCE  # one evaluation: (theta_i, phi, theta_r)
+    f = luminance(shader.single_scattering(preset.params, geom))  # one evaluation: (theta_i, phi, theta_r)
     colours = ("tab:purple", "tab:red", "tab:cyan")
     for k, (theta_i_deg, colour) in enumerate(zip(THETA_I_SAMPLES_DEG, colours)):
         for j, (phi_label, style) in enumerate((("0", "-"), (r"\pi", "--"))):
@@ -171,7 +177,7 @@ def draw_scattering_vs_phi(axes, preset) -> None:
     phi = np.linspace(-math.pi, math.pi, 721)
     theta_r_deg = (-10.0, 0.0, 10.0)
     geom = geometry(0.0, np.radians(theta_r_deg)[:, None], phi[None, :], 0.0, 0.5)
-    f = np.asarray(shader.single_scattering(preset.params, geom)) @ LUMINANCE
+    f = luminance(shader.single_scattering(preset.params, geom))
     for row, theta, colour in zip(f, theta_r_deg, ("tab:purple", "tab:red", "tab:cyan")):
         axes.plot(phi, row, color=colour, lw=1.8, label=rf"$\theta_r$ = {theta:g}°")
     set_azimuth_axis(axes)
@@ -189,7 +195,7 @@ def draw_multiple_scattering(axes, preset) -> None:
     theta_r = np.radians(np.linspace(-89.0, 89.0, 357))
     counts = np.asarray(HAIR_COUNTS, dtype=np.float64)
     geom = geometry(0.0, theta_r[None, :], 0.0, counts[:, None], 0.5)
-    radiance = np.asarray(shader.radiance(preset.params, geom)) @ LUMINANCE  # (count, theta_r)
+    radiance = luminance(shader.radiance(preset.params, geom))  # (count, theta_r)
     colours = ("black", "tab:blue", "tab:green", "tab:orange")
     for row, count, colour in zip(radiance, HAIR_COUNTS, colours):
         label = "n = 0 (lit directly)" if count == 0 else f"n = {count} hair{'s' if count > 1 else ''}"

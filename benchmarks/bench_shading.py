@@ -1,8 +1,10 @@
 """Shading benchmark: (fragment, light) evaluations per second of the artist-friendly shader.
 
 Full model (single + multiple scattering), float32, 10^6 pairs by default; forward and gradient
-(reverse mode, d sum(radiance) / d every control), and the parts apart to show where the time
-goes. Prints a table and writes benchmarks/results/shading.json.
+(reverse mode, d sum(radiance) / d every control). Twice: as the renderer evaluates it
+(render.shade.shaded_sum: chunks of pairs, summed into pixels, the gradient recomputing each
+chunk), and as one call of the shader on all pairs at once; then the parts apart, to show where
+the time goes. Prints a table and writes benchmarks/results/shading.json.
 
     python benchmarks/bench_shading.py [--pairs 1000000] [--repeats 5]
 """
@@ -20,7 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from afhfit.render.padding import size_class
+from afhfit.render.shade import shaded_sum
 from afhfit.shading import afc, geometry
+
+LIGHTS = 8  # the renderer's pairs: pairs / LIGHTS fragments under LIGHTS lights
+PIXELS = 256 * 256
 
 
 def random_geometry(pairs: int, seed: int = 0):
@@ -56,28 +63,43 @@ def main():
     full = afc.AFCShader()
     single_only = afc.AFCShader(multiple=frozenset())
 
+    fragments = size_class(args.pairs // LIGHTS)  # padded as prepare_scene pads
+    rng = np.random.default_rng(1)
+    pixel = jnp.asarray(np.sort(rng.integers(0, PIXELS, fragments)).astype(np.int32))
+    weight = jnp.asarray(rng.uniform(0.0, 0.1, fragments).astype(np.float32))
+    irradiance = jnp.ones((LIGHTS, 3), jnp.float32)
+    g_fl = jax.tree.map(lambda x: x.reshape(fragments, LIGHTS), random_geometry(fragments * LIGHTS))
+
+    def rendered(p, g):
+        return shaded_sum(full, p, pixel, weight, g, irradiance, PIXELS)
+
     cases = {
+        "renderer (shaded_sum), forward": eqx.filter_jit(rendered),
+        "renderer (shaded_sum), gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(rendered(p, g)))),
         "full, forward": eqx.filter_jit(lambda p, g: full.radiance(p, g)),
         "full, gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(full.radiance(p, g)))),
         "single scattering only, forward": eqx.filter_jit(lambda p, g: single_only.radiance(p, g)),
-        # the multiple scattering on its own: its fused loop is vectorised by LLVM, the full
-        # model's (one more add per element) is not - the gap is the (..., 3) RGB layout
         "multiple scattering only, forward": eqx.filter_jit(lambda p, g: full.multiple_scattering(p, g)),
         "multiple scattering tables only": eqx.filter_jit(lambda p: full.multiple_scattering_table(p)),
     }
     rows = []
     for name, fn in cases.items():
-        fn_args = (params,) if "tables" in name else (params, g)
+        renderer = "renderer" in name
+        fn_args = (params,) if "tables" in name else (params, g_fl if renderer else g)
         t = seconds(fn, *fn_args, repeats=args.repeats)
-        rows.append({"case": name, "seconds": t, "pairs_per_second": args.pairs / t if "tables" not in name else None})
-    forward = rows[0]["seconds"]
+        pairs = fragments * LIGHTS if renderer else args.pairs
+        rows.append({"case": name, "pairs": pairs, "seconds": t,
+                     "pairs_per_second": pairs / t if "tables" not in name else None})
+    # per pair, relative to the full model's forward pass on the same path (renderer or shader alone)
+    forward = {row["case"].split(",")[0]: row["seconds"] / row["pairs"] for row in rows[:4] if row["case"].endswith("forward")}
     for row in rows:
-        row["relative_to_forward"] = row["seconds"] / forward
+        path = row["case"].split(",")[0]
+        row["relative_to_forward"] = row["seconds"] / (forward.get(path, forward["full"]) * row["pairs"])
 
-    print(f"{'case':36s} {'seconds':>9s} {'pairs/s':>10s} {'x forward':>9s}")
+    print(f"{'case':40s} {'seconds':>9s} {'pairs/s':>10s} {'x forward':>9s}")
     for row in rows:
         rate = f"{row['pairs_per_second']:.3g}" if row["pairs_per_second"] else "-"
-        print(f"{row['case']:36s} {row['seconds']:9.4f} {rate:>10s} {row['relative_to_forward']:9.2f}")
+        print(f"{row['case']:40s} {row['seconds']:9.4f} {rate:>10s} {row['relative_to_forward']:9.2f}")
     result = {
         "pairs": args.pairs,
         "dtype": "float32",

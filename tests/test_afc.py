@@ -48,9 +48,9 @@ def test_r_lobe_peaks_at_r_shift_with_unit_height():
         offsets = np.array([-0.5, 0.0, 0.5]) * width * DEG
         theta_r = 2 * (-6.0 * DEG + offsets) - theta_i  # theta_h = r_shift + offset
         f = np.asarray(shader.single_scattering(p, geometry(theta_i, theta_r, 0.0)))
-        f = f * (np.cos(0.5 * (theta_r - theta_i)) ** 2)[:, None]  # undo eq. 12's 1/cos^2
-        np.testing.assert_allclose(f[1], [0.7, 0.35, 0.175], rtol=1e-6)
-        np.testing.assert_allclose(f[[0, 2]], np.exp(-0.125) * f[[1, 1]], rtol=1e-5)
+        f = f * np.cos(0.5 * (theta_r - theta_i)) ** 2  # undo eq. 12's 1/cos^2; f is (3, offsets)
+        np.testing.assert_allclose(f[:, 1], [0.7, 0.35, 0.175], rtol=1e-6)
+        np.testing.assert_allclose(f[:, [0, 2]], np.exp(-0.125) * f[:, [1, 1]], rtol=1e-5)
 
 
 def test_azimuthal_terms_match_equations():
@@ -250,15 +250,15 @@ def test_multiple_scattering_colour_follows_single_scattering_colour():
     shader = afc.AFCShader()
     g = geometry(jnp.array([0.2, -0.3, 0.5]), jnp.array([-0.4, 0.1, -0.2]), jnp.array([0.3, 2.5, 3.0]), jnp.array([5.0, 10.0, 2.0]))
     blond = params(tt_color=[0.9, 0.7, 0.4], trt_color=[0.9, 0.7, 0.4])
-    ms = np.asarray(ms_part(shader, blond, g))
-    assert np.all(ms[:, 0] > ms[:, 1]) and np.all(ms[:, 1] > ms[:, 2])  # red > green > blue, as the lobes
+    ms = np.asarray(ms_part(shader, blond, g))  # (3, points)
+    assert np.all(ms[0] > ms[1]) and np.all(ms[1] > ms[2])  # red > green > blue, as the lobes
     bluish = params(tt_color=[0.4, 0.7, 0.9], trt_color=[0.4, 0.7, 0.9])
     ms_blue = np.asarray(ms_part(shader, bluish, g))
-    np.testing.assert_allclose(ms_blue[:, ::-1], ms, rtol=0.2)  # mirrored colours, mirrored result
-    assert np.all(ms_blue[:, 2] > ms_blue[:, 0])
+    np.testing.assert_allclose(ms_blue[::-1], ms, rtol=0.2)  # mirrored colours, mirrored result
+    assert np.all(ms_blue[2] > ms_blue[0])
     grey = params(tt_color=[0.7, 0.7, 0.7], trt_color=[0.7, 0.7, 0.7], r_color=[0.7, 0.7, 0.7])
     ms_grey = np.asarray(ms_part(shader, grey, g))
-    np.testing.assert_allclose(ms_grey[:, 0], ms_grey[:, 2], rtol=1e-6)  # not tinted by itself
+    np.testing.assert_allclose(ms_grey[0], ms_grey[2], rtol=1e-6)  # not tinted by itself
 
 
 @pytest.mark.parametrize("scale", [0.01, 10.0, 100.0])
@@ -293,7 +293,7 @@ def test_no_hairs_in_the_way_means_no_forward_scattering():
     table, _ = shader.multiple_scattering_table(p)
     at = ds.lookup(table, g.theta_i)
     path = ds.path_to_light(g.hair_count, at.a_f, at.beta_f2)
-    np.testing.assert_array_equal(path.transmittance * (1.0 - path.direct_fraction[..., None]), 0.0)
+    np.testing.assert_array_equal(path.transmittance * (1.0 - path.direct_fraction), 0.0)  # (3, ...) * (...)
 
 
 def test_absorption_free_limits_stay_finite():
@@ -349,7 +349,7 @@ def test_gradients_match_finite_differences():
     with jax.enable_x64(True):
         p = in_float64(params(glint_intensity=1.0, glint_width=8.0, back_width=3.0))
         g = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), g)
-        loss = eqx.filter_jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])))
+        loss = eqx.filter_jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])[:, None]))
         grads = eqx.filter_jit(jax.grad(loss))(p)
         leaves, treedef = jax.tree_util.tree_flatten(p)
         grad_leaves = jax.tree_util.tree_leaves(grads)

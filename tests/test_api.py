@@ -42,8 +42,8 @@ def test_scattering_is_eq_12_with_glints_in_the_middle():
     preset = afhfit.default_preset()
     rng = np.random.default_rng(1)
     theta_i, theta_r, phi = rng.uniform(-1.4, 1.4, 50), rng.uniform(-1.4, 1.4, 50), rng.uniform(-math.pi, math.pi, 50)
-    expected = afc.pseudo_scattering(preset.params.single, geometry(theta_i, theta_r, phi, 0.0, 0.5))
-    np.testing.assert_allclose(afhfit.scattering(preset, theta_i, theta_r, phi), expected, rtol=1e-6)
+    expected = afc.pseudo_scattering(preset.params.single, geometry(theta_i, theta_r, phi, 0.0, 0.5))  # (3, 50)
+    np.testing.assert_allclose(afhfit.scattering(preset, theta_i, theta_r, phi), np.moveaxis(expected, 0, -1), rtol=1e-6)
     assert shader_for("afc", preset.params).single  # the default preset has every lobe
 
 

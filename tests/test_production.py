@@ -39,14 +39,15 @@ def grid(n=7, hair_count=0.0):
 def test_diffuse_alone_is_colour_times_intensity_times_cos_theta_i():
     p = params(**dict(OFF, diffuse_intensity=0.6, diffuse_color=[0.9, 0.5, 0.2], frontlit_gain=1.0, backlit_gain=1.0))
     g = grid()
-    expected = np.asarray([0.54, 0.3, 0.12]) * np.cos(np.asarray(g.theta_i))[..., None]
-    np.testing.assert_allclose(radiance(production.ProductionShader(), p, g), expected, rtol=1e-5, atol=1e-7)
+    expected = np.asarray([0.54, 0.3, 0.12]) * np.cos(np.asarray(g.theta_i))[..., None]  # (..., 3)
+    f = np.moveaxis(np.asarray(radiance(production.ProductionShader(), p, g)), 0, -1)
+    np.testing.assert_allclose(f, expected, rtol=1e-5, atol=1e-7)
 
 
 def test_goldman_gains_mix_front_and_back_light():
     p = params(**dict(OFF, diffuse_intensity=1.0, diffuse_color=[1, 1, 1], frontlit_gain=2.0, backlit_gain=0.5))
     phi = jnp.array([0.0, math.pi / 2, math.pi])
-    f = single(production.ProductionShader(), p, geometry(0.0, 0.0, phi))[:, 0]
+    f = single(production.ProductionShader(), p, geometry(0.0, 0.0, phi))[0]
     np.testing.assert_allclose(f, [2.0, 1.25, 0.5], rtol=1e-6)
 
 
@@ -59,10 +60,10 @@ def test_specular_peaks_at_the_shifted_mirror_cone(shift, lobe):
     shader = production.ProductionShader()
     for theta_i in (-0.6, 0.0, 0.4):
         theta_r = jnp.linspace(-math.pi / 2, math.pi / 2, 20001)
-        f = np.asarray(single(shader, p, geometry(theta_i, theta_r, 0.0)))
-        peak = float(theta_r[int(np.argmax(f[:, 0]))])
+        f = np.asarray(single(shader, p, geometry(theta_i, theta_r, 0.0)))  # (3, theta_r)
+        peak = float(theta_r[int(np.argmax(f[0]))])
         assert peak == pytest.approx(2 * shift * DEG - theta_i, abs=1e-3)  # theta_r = -theta_i, moved by the shift
-        np.testing.assert_allclose(f.max(axis=0), [0.8, 0.4, 0.2], rtol=1e-5)
+        np.testing.assert_allclose(f.max(axis=1), [0.8, 0.4, 0.2], rtol=1e-5)
         # Kajiya-Kay: cos^p of the angle to the cone
         offset = 0.1
         at = single(shader, p, geometry(theta_i, 2 * shift * DEG - theta_i + offset, 0.0))[0]
@@ -75,7 +76,7 @@ def test_specular_exponent_sets_the_width_and_no_light_beyond_the_cone():
     widths = []
     for exponent in (5.0, 50.0, 500.0):
         p = params(**dict(OFF, specular_intensity=1.0, specular_exponent=exponent, specular_shift=0.0))
-        f = np.asarray(single(shader, p, geometry(0.0, theta_r, 0.0)))[:, 0]
+        f = np.asarray(single(shader, p, geometry(0.0, theta_r, 0.0)))[0]
         widths.append(np.sum(f > 0.5))
         assert np.all(f >= 0)
     assert widths[0] > widths[1] > widths[2]
@@ -88,7 +89,7 @@ def test_rim_only_in_back_light():
     p = params(**dict(OFF, rim_intensity=0.7, rim_color=[1.0, 0.8, 0.5], rim_exponent=4.0))
     shader = production.ProductionShader()
     phi = jnp.linspace(-math.pi, math.pi, 721)
-    f = np.asarray(single(shader, p, geometry(0.3, -0.2, phi)))[:, 0]
+    f = np.asarray(single(shader, p, geometry(0.3, -0.2, phi)))[0]
     assert f[360] == 0.0  # phi = 0: viewer on the light's side
     np.testing.assert_allclose(f[[0, -1]], 0.7, rtol=1e-5)  # straight through the fibre
     np.testing.assert_allclose(f, 0.7 * ((1 - np.cos(np.asarray(phi))) / 2) ** 4, rtol=1e-4, atol=1e-7)
@@ -96,7 +97,7 @@ def test_rim_only_in_back_light():
     assert f[front].max() < 0.7 * 0.5**4 + 1e-6 < f[~front].max()
     # independent of the inclinations, and unaffected by Goldman's gains
     g = geometry(jnp.array([-1.0, 0.0, 1.2]), jnp.array([0.5, -1.3, 0.0]), math.pi)
-    np.testing.assert_allclose(single(shader, p, g)[:, 0], 0.7, rtol=1e-5)
+    np.testing.assert_allclose(single(shader, p, g)[0], 0.7, rtol=1e-5)
     np.testing.assert_array_equal(single(shader, params(**dict(OFF, rim_intensity=0.7, rim_color=[1.0, 0.8, 0.5], rim_exponent=4.0,
                                                             backlit_gain=5.0)), g), single(shader, p, g))
 
@@ -112,7 +113,7 @@ def test_hairs_in_the_way_shadow_it():
 def test_defaults_look_blond():
     shader = production.ProductionShader()
     f = np.asarray(radiance(shader, params(), grid(9)))
-    mean = f.reshape(-1, 3).mean(axis=0)
+    mean = f.reshape(3, -1).mean(axis=1)
     assert mean[0] > mean[1] > mean[2] > 0
     assert np.all(f >= 0)
 
@@ -183,7 +184,7 @@ def test_gradients_match_finite_differences():
         p = in_float64(params())
         g = geometry(*(jnp.asarray(x, jnp.float64) for x in
                        ([0.2, -0.5, 0.8], [-0.3, 0.2, -0.8], [0.4, 2.9, 1.0], [0.0, 0.3, 0.0])))
-        loss = jax.jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])))
+        loss = jax.jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])[:, None]))
         grads = jax.jit(jax.grad(loss))(p)
         leaves, treedef = jax.tree_util.tree_flatten(p)
         for k, (leaf, grad) in enumerate(zip(leaves, jax.tree_util.tree_leaves(grads))):

@@ -20,16 +20,20 @@ SIZE = 48
 
 
 class LambertShader(AbstractShader):
-    """f = colour, attenuated by exp(-absorption * hair_count): radiance = f cos(theta_i) exp(...)."""
+    """f = colour, attenuated by exp(-absorption * hair_count): radiance = f cos(theta_i) exp(...).
+
+    Channels first, as every shader (afhfit/shading/base.py): (3, F, L).
+    """
 
     name = "lambert-test"
 
     def single_scattering(self, params, geom):
-        return params["colour"] * jnp.ones_like(geom.theta_i)[..., None]
+        theta_i = jnp.asarray(geom.theta_i)
+        return params["colour"].reshape((3,) + (1,) * theta_i.ndim) * jnp.ones_like(theta_i)
 
-    def radiance(self, params, geom):
+    def radiance(self, params, geom, table=None):  # no per-evaluation table (AbstractShader's None)
         shade = jnp.cos(geom.theta_i) * jnp.exp(-params["absorption"] * geom.hair_count)
-        return self.single_scattering(params, geom) * shade[..., None]
+        return self.single_scattering(params, geom) * shade
 
 
 PARAMS = {"colour": jnp.array([0.9, 0.6, 0.3]), "absorption": jnp.array(0.4)}
@@ -154,3 +158,27 @@ def test_two_devices_render_the_same_image(tmp_path):
     single = np.asarray(render_linear(LambertShader(), PARAMS, prepared))
     sharded = np.load(output)
     assert np.abs(sharded - single).max() <= 1e-6 * max(1.0, np.abs(single).max())
+
+
+def test_shading_in_chunks_renders_and_differentiates_as_in_one_go(monkeypatch):
+    """The fragments are shaded in chunks (shade.CHUNK_PAIRS): many small chunks give the same
+    images, gradients and tangents as one chunk of everything, with the real shader (its
+    Dual Scattering table is computed once, outside the chunks)."""
+    from afhfit.render import shade
+    from afhfit.shading import afc
+
+    prepared = prepare_scene(hanging_scene(), hanging_groom())
+    shader, params = afc.AFCShader(), afc.params_from_values({"back_width": 3.0}, "test")
+    probe = jnp.asarray(np.random.default_rng(1).uniform(size=(2, SIZE, SIZE, 3)), jnp.float32)
+
+    def results():
+        loss = lambda p: jnp.sum(probe * render_linear(shader, p, prepared))
+        tangent = jax.tree.map(jnp.ones_like, params)
+        return (render_linear(shader, params, prepared), jax.grad(loss)(params), jax.jvp(loss, (params,), (tangent,))[1])
+
+    one_go = results()
+    monkeypatch.setattr(shade, "CHUNK_PAIRS", 64)
+    assert prepared.weight.shape[0] * 2 // 64 >= 8  # really many chunks
+    chunked = results()
+    for a, b in zip(jax.tree.leaves(one_go), jax.tree.leaves(chunked)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-5, atol=1e-7)

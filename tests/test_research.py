@@ -197,12 +197,12 @@ def brute_force_energies(shader, p, theta_i, n_theta=361, n_phi=721):
     phi = np.linspace(-math.pi, math.pi, n_phi)
     TR, PH = np.meshgrid(theta_r, phi, indexing="ij")
     with jax.enable_x64(True):
-        s = np.asarray(single(shader, in_float64(p), geometry64(theta_i, TR, PH)))
-    weighted = s * np.cos(TR)[..., None]
-    total = integrate.simpson(integrate.simpson(weighted, x=phi, axis=1), x=theta_r, axis=0)
+        s = np.asarray(single(shader, in_float64(p), geometry64(theta_i, TR, PH)))  # (3, theta_r, phi)
+    weighted = s * np.cos(TR)
+    total = integrate.simpson(integrate.simpson(weighted, x=phi, axis=2), x=theta_r, axis=1)
     front_phi = np.where(np.abs(phi) > math.pi / 2, 1.0, 0.0)
     front_phi[np.isclose(np.abs(phi), math.pi / 2)] = 0.5
-    front = integrate.simpson(integrate.trapezoid(weighted * front_phi[None, :, None], x=phi, axis=1), x=theta_r, axis=0)
+    front = integrate.simpson(integrate.trapezoid(weighted * front_phi[None, None, :], x=phi, axis=2), x=theta_r, axis=1)
     return total, front
 
 
@@ -338,7 +338,7 @@ def test_more_absorption_less_multiple_scattering():
     g = geometry(jnp.array([0.2, -0.3]), jnp.array([-0.4, 0.1]), jnp.array([0.3, 2.5]), jnp.array([5.0, 20.0]))
     light = np.asarray(multiple(shader, params(absorption=[0.1, 0.2, 0.4]), g))
     dark = np.asarray(multiple(shader, params(absorption=[1.0, 2.0, 4.0]), g))
-    assert np.all(dark < light) and np.all(light[:, 0] > light[:, 2])
+    assert np.all(dark < light) and np.all(light[0] > light[2])  # (3, points)
 
 
 # ---------------------------------------------------------------- extremes, precision, gradients
@@ -400,7 +400,7 @@ def test_gradients_match_finite_differences():
     with jax.enable_x64(True):
         p = in_float64(params(cuticle_tilt=3.0, longitudinal_roughness=0.2, azimuthal_roughness=0.4))
         g = geometry64([0.2, -0.5, 0.8], [-0.3, 0.1, -0.6], [0.4, 2.9, 1.0], [0.0, 4.0, 12.0], 0.4)
-        loss = jax.jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])))
+        loss = jax.jit(lambda q: jnp.sum(shader.radiance(q, g) * jnp.array([1.0, 0.7, 0.3])[:, None]))
         grads = jax.jit(jax.grad(loss))(p)
         leaves, treedef = jax.tree_util.tree_flatten(p)
         for k, (leaf, grad) in enumerate(zip(leaves, jax.tree_util.tree_leaves(grads))):
@@ -425,7 +425,8 @@ def test_for_params_and_registry():
     np.testing.assert_array_equal(radiance(off, params(intensity=0.0), g), 0.0)
     assert shader_for("research", params(intensity=0.0), frozenset({"intensity"})).single == frozenset(research.LOBES)
     only_r = research.ResearchShader(single=frozenset({"r"}), multiple=frozenset())
-    np.testing.assert_allclose(single(only_r, params(), g), components(params(), g)["r"])
+    # scattering_components keeps the quadrature's (..., 3); the shader's single scattering is (3, ...)
+    np.testing.assert_allclose(single(only_r, params(), g), np.moveaxis(np.asarray(components(params(), g)["r"]), -1, 0))
 
 
 def test_presets_round_trip_and_errors():

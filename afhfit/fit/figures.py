@@ -17,7 +17,7 @@ from matplotlib.figure import Figure
 
 from ..io.atomic import atomic_output
 from .report import display, display_exposure
-from .residuals import REC709_LUMINANCE
+from ..io.images import REC709_LUMINANCE
 from .solve import SOLVER_TITLES
 
 SOLVER_COLOURS = {"lm": "tab:blue", "gn": "tab:orange", "dogleg": "tab:green", "bfgs": "tab:red", "adam": "tab:purple"}

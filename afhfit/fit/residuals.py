@@ -52,9 +52,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import render as rendering
+from ..io.images import REC709_LUMINANCE
 from .jacobian import FragmentChunks, fragment_chunks, image_jacobian
 
-REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 COVERED = 0.5  # a pixel is hair when at least this much of it is covered
 
 

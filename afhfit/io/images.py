@@ -17,6 +17,7 @@ import OpenImageIO as oiio
 from ..errors import InputError
 from .atomic import atomic_output
 
+REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # linear RGB -> luminance, Rec. 709 primaries
 _FLOAT_TYPES = (oiio.BASETYPE.HALF, oiio.BASETYPE.FLOAT, oiio.BASETYPE.DOUBLE)
 _CHANNEL_NAMES = {1: ("Y",), 2: ("Y", "A"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 

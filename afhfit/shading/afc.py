@@ -22,7 +22,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import dual_scattering as ds
-from .base import AbstractShader, ShadingGeometry, computed_apart
+from .base import AbstractShader, ShadingGeometry, broadcast_geometry, channels, computed_apart
 from ..errors import InputError
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 from .lobes import (
@@ -145,8 +145,9 @@ def glint_angle(glint_angle_range, strand_random):
 
 
 def component(color, intensity, longitudinal_term, azimuthal_term):
-    """f'_X = C_X I_X M'_X N'_X (eq. 11), RGB in the last axis."""
-    return color * (intensity * longitudinal_term * azimuthal_term)[..., None]
+    """f'_X = C_X I_X M'_X N'_X (eq. 11), channels first."""
+    term = intensity * longitudinal_term * azimuthal_term
+    return channels(color, term) * term
 
 
 def half_angles(theta_i, theta_r):
@@ -176,8 +177,8 @@ def single_scattering_components(c: LobeControls, geom: ShadingGeometry, lobes=f
 def pseudo_scattering(c: LobeControls, geom: ShadingGeometry, lobes=frozenset(LOBES + ("glints",))):
     """f'_s = sum_X f'_X / cos^2(theta_d) (eq. 12), the cosine floored (lobes.COS2_THETA_D_FLOOR)."""
     parts = single_scattering_components(c, geom, lobes)
-    total = sum(parts.values()) if parts else jnp.zeros(jnp.shape(geom.inverse_cos2_theta_d) + (3,))
-    return total * geom.inverse_cos2_theta_d[..., None]
+    total = sum(parts.values()) if parts else jnp.zeros((3,) + jnp.shape(geom.inverse_cos2_theta_d))
+    return total * geom.inverse_cos2_theta_d
 
 
 # ---------------------------------------------------------------- normalisation (eq. 13)
@@ -290,11 +291,11 @@ def forward_scattering(c: LobeControls, lobes, theta_h, inverse_cos2_theta_d, va
     for k, name in enumerate(LOBES):
         if name not in lobes:
             continue
-        inverse_spread2 = 1.0 / (width[k] ** 2 + variance_f)  # (..., 3)
-        offset = theta_h[..., None] - shift[k]
+        inverse_spread2 = 1.0 / (width[k] ** 2 + variance_f)  # (3, ...)
+        offset = theta_h - shift[k]
         m_g = jnp.exp(-0.5 * offset**2 * inverse_spread2) * (width[k] * jnp.sqrt(inverse_spread2))
-        total = total + weight[k] * m_g
-    return total * inverse_cos2_theta_d[..., None]
+        total = total + channels(weight[k], theta_h) * m_g
+    return total * inverse_cos2_theta_d
 
 
 # ---------------------------------------------------------------- the shader
@@ -335,26 +336,30 @@ class AFCShader(AbstractShader):
         return cls(single=single, multiple=multiple if ms_on else frozenset())
 
     def single_scattering(self, params: AFCParams, geom: ShadingGeometry):
-        return pseudo_scattering(params.single, geom, self.single)
+        return pseudo_scattering(params.single, broadcast_geometry(geom), self.single)
 
     def multiple_scattering_table(self, params: AFCParams):
-        """Dual Scattering's tables for f'_s^norm: once per evaluation, not per point."""
+        """Dual Scattering's tables for f'_s^norm and the normaliser: once per evaluation, not per point."""
+        if not self.multiple:
+            return None
         normalised = normalised_lobes(params.multiple_scattering_lobes, self.multiple)
         return ds.dual_scattering_table(normalised.energies), normalised.inverse_energy
 
-    def radiance(self, params: AFCParams, geom: ShadingGeometry):
+    def radiance(self, params: AFCParams, geom: ShadingGeometry, table=None):
+        geom = broadcast_geometry(geom)
         single = ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
-        return single + self.multiple_scattering(params, geom) if self.multiple else single
+        return single + self.multiple_scattering(params, geom, table) if self.multiple else single
 
-    def multiple_scattering(self, params: AFCParams, geom: ShadingGeometry):
+    def multiple_scattering(self, params: AFCParams, geom: ShadingGeometry, table=None):
         """Dual Scattering on f'_s^norm with the F.S. and B.S. adjusts (5.2.3), per unit irradiance."""
-        table, inverse_energy = self.multiple_scattering_table(params)
+        geom = broadcast_geometry(geom)
+        table, inverse_energy = self.multiple_scattering_table(params) if table is None else table
         at, inverse_energy = ds.lookup((table, inverse_energy), geom.theta_i)
         path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
         theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
         inverse_cos2_theta_d = geom.inverse_cos2_theta_d
 
-        back_adjust = params.back_color * params.back_intensity
+        back_adjust = channels(params.back_color * params.back_intensity, theta_h)
         back_centre = at.delta_b + params.back_shift
         back_variance = at.sigma_b2 + params.back_width**2
         f_back_direct = back_adjust * ds.backscattering(theta_h, inverse_cos2_theta_d, at.A_b, back_centre, back_variance)
@@ -363,7 +368,8 @@ class AFCShader(AbstractShader):
         )
         lobes = params.multiple_scattering_lobes
         f_scatter = forward_scattering(lobes, self.multiple, theta_h, inverse_cos2_theta_d, path.variance)
-        f_scatter = (params.forward_color * params.forward_intensity) * f_scatter * inverse_energy[..., None]
+        forward_adjust = channels(params.forward_color * params.forward_intensity, theta_h)
+        f_scatter = forward_adjust * f_scatter * inverse_energy
         return ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.cos_theta_i)
 
 

@@ -4,6 +4,13 @@ Angles follow Marschner et al. 2003 (and CONTRACT.md, "Python API"): ``theta_i``
 are the inclinations of the directions *toward the light* and *toward the viewer* from the fibre's
 normal plane (sin theta = omega . tangent); ``phi = phi_r - phi_i`` in (-pi, pi] is their relative
 azimuth around the fibre, 0 back toward the light, pi straight through the fibre.
+
+Channels first. Every RGB quantity a shader computes per point is laid out (3, ...), the colour
+channel before the points. XLA:CPU vectorises a fused per-point loop across the points only when
+the channel axis is outermost: with (..., 3) the three channels are interleaved in memory, LLVM
+turns down the strided vector stores, and the full artist-friendly shader ran 4x slower
+(benchmarks/bench_shading.py). The renderer keeps the layout to its per-pixel sums; only
+``afhfit.scattering`` returns the CONTRACT's (..., 3).
 """
 
 from __future__ import annotations
@@ -55,6 +62,17 @@ def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5) -> Shadin
     )
 
 
+def broadcast_geometry(geom: ShadingGeometry) -> ShadingGeometry:
+    """Every field of ``geom`` broadcast to their common shape, so that :func:`channels` lines
+    the channel axis up in front of all of them."""
+    return ShadingGeometry(*jnp.broadcast_arrays(*jax.tree.leaves(geom)))
+
+
+def channels(rgb, points):
+    """An RGB triple (3,) shaped (3, 1, ..., 1) to broadcast against per-point arrays like ``points``."""
+    return jnp.reshape(rgb, (3,) + (1,) * jnp.ndim(points))
+
+
 def computed_apart(table):
     """``table`` itself, but computed before and apart from what uses it.
 
@@ -79,10 +97,17 @@ class AbstractShader(eqx.Module):
     name: ClassVar[str]
 
     @abc.abstractmethod
-    def single_scattering(self, params, geom: ShadingGeometry) -> Float[Array, "... 3"]:
-        """The fibre scattering function f_s(theta_i, theta_r, phi) (per unit solid angle), RGB."""
+    def single_scattering(self, params, geom: ShadingGeometry) -> Float[Array, "3 ..."]:
+        """The fibre scattering function f_s(theta_i, theta_r, phi) (per unit solid angle), RGB
+        channels first."""
+
+    def multiple_scattering_table(self, params):
+        """What the shader computes once per evaluation rather than per point (Dual Scattering's
+        tables), or None. The renderer computes it once and hands it to every chunk of points."""
+        return None
 
     @abc.abstractmethod
-    def radiance(self, params, geom: ShadingGeometry) -> Float[Array, "... 3"]:
+    def radiance(self, params, geom: ShadingGeometry, table=None) -> Float[Array, "3 ..."]:
         """Outgoing radiance per unit irradiance of a directional light: f cos(theta_i), with
-        self-shadowing and multiple scattering where the shader has them."""
+        self-shadowing and multiple scattering where the shader has them; channels first.
+        ``table``: ``multiple_scattering_table(params)``, computed here when not given."""

@@ -102,20 +102,19 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
 
 
 def lookup(tables, theta_i):
-    """Every (T, ...) leaf of the pytree ``tables`` linearly interpolated at theta_i (shape S).
+    """Every (T, *C) leaf of the pytree ``tables`` linearly interpolated at theta_i (shape S),
+    channels first: (*C, *S), as the shaders lay out RGB (base.py, "Channels first").
 
-    One gather of rows per leaf, never a stack of gathered columns: XLA:CPU evaluates a fused
-    stack element by element, without vector instructions.
+    One gather per leaf, along the table's last axis, of a value and a slope per cell.
     """
     position = (jnp.clip(theta_i, -math.pi / 2, math.pi / 2) + math.pi / 2) * ((TABLE_SIZE - 1) / math.pi)
     cell = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, TABLE_SIZE - 2)
     t = position - cell
 
     def interpolate(leaf):
-        # value and slope per cell: a lerp between two gathered rows compiles to scalar code (4x slower)
-        value, slope = computed_apart(leaf[:-1]), computed_apart(leaf[1:] - leaf[:-1])
-        at_cell = lambda rows: rows.at[cell].get(mode="promise_in_bounds")
-        return at_cell(value) + at_cell(slope) * t.reshape(t.shape + (1,) * (leaf.ndim - 1))
+        # a lerp between two gathered entries compiled to scalar code (4x slower, measured with channels last)
+        value, slope = (computed_apart(jnp.moveaxis(x, 0, -1)) for x in (leaf[:-1], leaf[1:] - leaf[:-1]))
+        return value[..., cell] + slope[..., cell] * t
 
     return jax.tree.map(interpolate, tables)
 
@@ -124,8 +123,8 @@ class PathToLight(eqx.Module):
     """What the hairs between a point and the light do to the light (Zinke et al. 2008, 4.1)."""
 
     direct_fraction: Float[Array, "..."]  # share of the light arriving unscattered
-    transmittance: Float[Array, "... 3"]  # T_f = a_f^n
-    variance: Float[Array, "... 3"]  # sigma_f^2 = n beta_f^2
+    transmittance: Float[Array, "3 ..."]  # T_f = a_f^n
+    variance: Float[Array, "3 ..."]  # sigma_f^2 = n beta_f^2
 
 
 def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
@@ -134,7 +133,7 @@ def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
     directFraction blends from 1 (n = 0) to 0 (n >= 1), the real-time form of the model's
     shadow ray, so that images vary continuously with the counts.
     """
-    n = hair_count[..., None]
+    n = hair_count
     log_a_f = jnp.log(jnp.maximum(a_f, 1e-30))  # a_f = 0: T_f = 0 for n > 0, 1 for n = 0
     return PathToLight(
         direct_fraction=jnp.clip(1.0 - hair_count, 0.0, 1.0),
@@ -145,7 +144,7 @@ def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
 
 def backscattering(theta_h, inverse_cos2_theta_d, A_b, delta_b, variance):
     """f_back = 2 A_b g(theta_h - delta_b, variance) / (pi cos^2 theta_d) (Zinke et al. eq. 17)."""
-    return 2.0 * A_b * unit_area_gaussian(theta_h[..., None] - delta_b, variance) * (inverse_cos2_theta_d[..., None] / math.pi)
+    return 2.0 * A_b * unit_area_gaussian(theta_h - delta_b, variance) * (inverse_cos2_theta_d / math.pi)
 
 
 def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter, cos_theta_i):
@@ -162,15 +161,15 @@ def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter
     stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop without vector
     instructions: 4x slower, measured).
     """
-    direct = path.direct_fraction[..., None]
+    direct = path.direct_fraction
     local = direct * DENSITY_BACK * f_back_direct
     scattered = path.transmittance * (1.0 - direct) * DENSITY_FRONT * (
         f_scatter + math.pi * DENSITY_BACK * f_back_scatter
     )
-    return (local + scattered) * cos_theta_i[..., None]
+    return (local + scattered) * cos_theta_i
 
 
 def combine_single(f_direct, hair_count, cos_theta_i):
     """Without multiple scattering: the directly lit share of the single scattering, f_s cos(theta_i)."""
-    direct = jnp.clip(1.0 - hair_count, 0.0, 1.0)[..., None]
-    return direct * f_direct * cos_theta_i[..., None]
+    direct = jnp.clip(1.0 - hair_count, 0.0, 1.0)
+    return direct * f_direct * cos_theta_i

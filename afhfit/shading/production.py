@@ -28,7 +28,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import dual_scattering as ds
-from .base import AbstractShader, ShadingGeometry
+from .base import AbstractShader, ShadingGeometry, broadcast_geometry, channels
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 
 COMPONENTS = ("diffuse", "specular", "secondary", "rim")
@@ -117,20 +117,21 @@ def rim(phi, exponent):
 
 
 def components(c: ProductionParams, geom: ShadingGeometry, present=frozenset(COMPONENTS)):
-    """{component: its term of f}, RGB (..., 3), for the components asked for."""
-    theta_i, theta_r, phi = jnp.broadcast_arrays(*(jnp.asarray(x) for x in (geom.theta_i, geom.theta_r, geom.phi)))
-    direction = goldman_directionality(phi, c.frontlit_gain, c.backlit_gain)[..., None]
+    """{component: its term of f}, RGB channels first (3, ...), for the components asked for."""
+    geom = broadcast_geometry(geom)
+    theta_i, theta_r, phi = geom.theta_i, geom.theta_r, geom.phi
+    direction = goldman_directionality(phi, c.frontlit_gain, c.backlit_gain)
     out = {}
     if "diffuse" in present:
-        out["diffuse"] = direction * kajiya_kay_diffuse(c.diffuse_color, c.diffuse_intensity)
+        out["diffuse"] = channels(kajiya_kay_diffuse(c.diffuse_color, c.diffuse_intensity), phi) * direction
     if "specular" in present:
         lobe = kajiya_kay_specular(theta_i, theta_r, c.specular_shift, c.specular_exponent)
-        out["specular"] = direction * c.specular_color * (c.specular_intensity * lobe)[..., None]
+        out["specular"] = channels(c.specular_color, phi) * (c.specular_intensity * direction * lobe)
     if "secondary" in present:
         lobe = kajiya_kay_specular(theta_i, theta_r, c.secondary_shift, c.secondary_exponent)
-        out["secondary"] = direction * c.secondary_color * (c.secondary_intensity * lobe)[..., None]
+        out["secondary"] = channels(c.secondary_color, phi) * (c.secondary_intensity * direction * lobe)
     if "rim" in present:
-        out["rim"] = c.rim_color * (c.rim_intensity * rim(phi, c.rim_exponent))[..., None]
+        out["rim"] = channels(c.rim_color, phi) * (c.rim_intensity * rim(phi, c.rim_exponent))
     return out
 
 
@@ -155,12 +156,10 @@ class ProductionShader(AbstractShader):
 
     def single_scattering(self, params: ProductionParams, geom: ShadingGeometry):
         parts = components(params, geom, self.components)
-        if not parts:
-            shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (geom.theta_i, geom.theta_r, geom.phi)))
-            return jnp.zeros(shape + (3,))
-        return sum(parts.values())
+        return sum(parts.values()) if parts else jnp.zeros((3,) + broadcast_geometry(geom).phi.shape)
 
-    def radiance(self, params: ProductionParams, geom: ShadingGeometry):
+    def radiance(self, params: ProductionParams, geom: ShadingGeometry, table=None):
+        geom = broadcast_geometry(geom)
         return ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
 
 

@@ -46,7 +46,7 @@ import numpy as np
 from jax.scipy.special import i0e
 
 from . import dual_scattering as ds
-from .base import AbstractShader, ShadingGeometry
+from .base import AbstractShader, ShadingGeometry, broadcast_geometry
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 
 LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: the lobe axis P
@@ -263,13 +263,9 @@ def azimuthal_factors(params: ResearchParams, crossing: FibreCrossing, phi):
     return jnp.einsum("h,...hp,...hpc->...pc", crossing.weight, n, crossing.attenuation)
 
 
-def broadcast_geometry(geom: ShadingGeometry) -> ShadingGeometry:
-    """Every field of ``geom`` broadcast to their common shape."""
-    return ShadingGeometry(*jnp.broadcast_arrays(*jax.tree.leaves(geom)))
-
-
 def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=frozenset(LOBES)):
-    """{lobe: intensity M_p N_p-averaged} for the lobes asked for: the terms of S, RGB (..., 3)."""
+    """{lobe: intensity M_p N_p-averaged} for the lobes asked for: the terms of S, RGB (..., 3) as
+    the quadrature over h lays them out (single_scattering moves the channels first)."""
     geom = broadcast_geometry(geom)
     crossing = fibre_crossing(params, geom.theta_i)
     variance = longitudinal_variance(params.longitudinal_roughness)
@@ -316,14 +312,14 @@ def forward_scattering(params: ResearchParams, front_energy, theta_i, theta_r, v
     N^G_p = E_p,front(theta_i) / pi, the average of A_p N_p over the front half of azimuths;
     M^G_p = M_p convolved with the forward spread sigma_f^2 (theta_h): the d'Eon lobe of variance
     v_p + 4 sigma_f^2 (its variance in theta_i + theta_r), which keeps integrating to 1.
-    front_energy (..., P, 3), variance_f (..., 3).
+    Channels first: front_energy (P, 3, ...), variance_f (3, ...), the angles (...).
     """
-    variance = longitudinal_variance(params.longitudinal_roughness)  # (P,)
-    spread = variance[:, None] + 4.0 * variance_f[..., None, :]  # (..., P, 3)
-    k = jnp.asarray(TILT_ROTATION, dtype=spread.dtype)
-    tilted = tilted_inclination(jnp.asarray(theta_i)[..., None], k, params.cuticle_tilt)[..., None]
-    m_g = longitudinal(tilted, jnp.asarray(theta_r)[..., None, None], spread)
-    return jnp.sum(m_g * front_energy, axis=-2) / math.pi
+    per_lobe = (-1, 1) + (1,) * jnp.ndim(theta_i)  # (P, 1, ...) against (3, ...)
+    variance = longitudinal_variance(params.longitudinal_roughness).reshape(per_lobe)
+    spread = variance + 4.0 * variance_f  # (P, 3, ...)
+    k = jnp.asarray(TILT_ROTATION, dtype=spread.dtype).reshape(per_lobe)
+    m_g = longitudinal(tilted_inclination(theta_i, k, params.cuticle_tilt), theta_r, spread)
+    return jnp.sum(m_g * front_energy, axis=0) / math.pi
 
 
 # ---------------------------------------------------------------- the shader
@@ -349,23 +345,26 @@ class ResearchShader(AbstractShader):
 
     def single_scattering(self, params: ResearchParams, geom: ShadingGeometry):
         if not self.single:
-            return jnp.zeros(broadcast_geometry(geom).theta_i.shape + (3,))
-        return sum(scattering_components(params, geom, self.single).values())
+            return jnp.zeros((3,) + broadcast_geometry(geom).theta_i.shape)
+        return jnp.moveaxis(sum(scattering_components(params, geom, self.single).values()), -1, 0)
 
     def multiple_scattering_table(self, params: ResearchParams):
         """The lobe energies and Dual Scattering's tables: once per evaluation, not per point."""
+        if not self.multiple:
+            return None
         energies = lobe_energies(params, self.multiple)
         return energies, ds.dual_scattering_table(energies)
 
-    def radiance(self, params: ResearchParams, geom: ShadingGeometry):
+    def radiance(self, params: ResearchParams, geom: ShadingGeometry, table=None):
+        geom = broadcast_geometry(geom)
         single = ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
-        return single + self.multiple_scattering(params, geom) if self.multiple else single
+        return single + self.multiple_scattering(params, geom, table) if self.multiple else single
 
-    def multiple_scattering(self, params: ResearchParams, geom: ShadingGeometry):
+    def multiple_scattering(self, params: ResearchParams, geom: ShadingGeometry, table=None):
         """Plain Dual Scattering (Zinke et al. 2008) on S, per unit irradiance, times ``intensity``."""
         geom = broadcast_geometry(geom)
-        energies, table = self.multiple_scattering_table(params)
-        at, front = ds.lookup((table, energies.front), geom.theta_i)  # front: (..., P, 3)
+        energies, table = self.multiple_scattering_table(params) if table is None else table
+        at, front = ds.lookup((table, energies.front), geom.theta_i)  # front: (P, 3, ...)
         path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
         theta_h = 0.5 * (geom.theta_i + geom.theta_r)
         f_back_direct = ds.backscattering(theta_h, geom.inverse_cos2_theta_d, at.A_b, at.delta_b, at.sigma_b2)
