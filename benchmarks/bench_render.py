@@ -32,7 +32,7 @@ from afhfit.io.presets import default_preset
 from afhfit.render import prepare_scene, render_linear
 from afhfit.scene import scene_from_dict
 from afhfit.shading import shader_for
-from afhfit.shading.base import AbstractShader
+from afhfit.shading.base import AbstractShader, channels
 
 RESULTS = Path(__file__).parent / "results" / "render.json"
 LIGHT_DIRECTIONS = [  # travel directions around the head: key, back, sides, top, three-quarters
@@ -56,12 +56,13 @@ class LobeCostShader(AbstractShader):
             longitudinal = jnp.exp(-0.5 * ((theta_h - shift) / width) ** 2) / (width * jnp.sqrt(2 * jnp.pi))
             azimuthal = jnp.cos(0.5 * geom.phi) ** 2 + jnp.exp(-((jnp.abs(geom.phi) - jnp.pi) ** 2) / 0.3)
             fresnel = jnp.power(1 - jnp.abs(jnp.cos(theta_d)), 5.0)
-            total = total + (longitudinal * azimuthal * (0.04 + 0.96 * fresnel))[..., None] * colour
-        return total / jnp.cos(theta_d)[..., None] ** 2
+            lobe = longitudinal * azimuthal * (0.04 + 0.96 * fresnel)
+            total = total + channels(colour, lobe) * lobe  # channels first, as every shader
+        return total / jnp.cos(theta_d) ** 2
 
-    def radiance(self, params, geom):
-        attenuation = jnp.exp(-params["absorption"] * geom.hair_count[..., None])
-        return self.single_scattering(params, geom) * jnp.cos(geom.theta_i)[..., None] * attenuation
+    def radiance(self, params, geom, table=None):
+        attenuation = jnp.exp(-channels(params["absorption"], geom.hair_count) * geom.hair_count)
+        return self.single_scattering(params, geom) * jnp.cos(geom.theta_i) * attenuation
 
 
 LOBE_PARAMS = {
