@@ -136,7 +136,7 @@ def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
     n = hair_count
     log_a_f = jnp.log(jnp.maximum(a_f, 1e-30))  # a_f = 0: T_f = 0 for n > 0, 1 for n = 0
     return PathToLight(
-        direct_fraction=jnp.clip(1.0 - hair_count, 0.0, 1.0),
+        direct_fraction=jnp.clip(1.0 - n, 0.0, 1.0),
         transmittance=jnp.exp(n * log_a_f),
         variance=n * beta_f2,
     )
