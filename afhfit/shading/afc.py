@@ -22,7 +22,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import dual_scattering as ds
-from .base import AbstractShader, ShadingGeometry, broadcast_geometry, channels, computed_apart
+from .base import ShadingGeometry, broadcast_geometry, channels, computed_apart
 from ..errors import InputError
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 from .lobes import (
@@ -313,7 +313,7 @@ def _present_lobes(c: LobeControls, free: frozenset[str]) -> frozenset[str]:
     return frozenset(lobes)
 
 
-class AFCShader(AbstractShader):
+class AFCShader(ds.DualScatteringShader):
     """The artist-friendly shader; the fields say which components are computed at all.
 
     ``single``: lobes of the single scattering; ``multiple``: lobes feeding the multiple
@@ -344,11 +344,6 @@ class AFCShader(AbstractShader):
             return None
         normalised = normalised_lobes(params.multiple_scattering_lobes, self.multiple)
         return ds.dual_scattering_table(normalised.energies), normalised.inverse_energy
-
-    def radiance(self, params: AFCParams, geom: ShadingGeometry, table=None):
-        geom = broadcast_geometry(geom)
-        single = ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
-        return single + self.multiple_scattering(params, geom, table) if self.multiple else single
 
     def multiple_scattering(self, params: AFCParams, geom: ShadingGeometry, table=None):
         """Dual Scattering on f'_s^norm with the F.S. and B.S. adjusts (5.2.3), per unit irradiance."""

@@ -27,6 +27,7 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
 
 from __future__ import annotations
 
+import abc
 import math
 
 import equinox as eqx
@@ -34,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .base import computed_apart
+from .base import AbstractShader, ShadingGeometry, broadcast_geometry, computed_apart
 from .lobes import unit_area_gaussian
 
 DENSITY_FRONT = 0.7  # d_f: hair density factor (human hair 0.6 to 0.8)
@@ -173,3 +174,18 @@ def combine_single(f_direct, hair_count, cos_theta_i):
     """Without multiple scattering: the directly lit share of the single scattering, f_s cos(theta_i)."""
     direct = jnp.clip(1.0 - hair_count, 0.0, 1.0)
     return direct * f_direct * cos_theta_i
+
+
+class DualScatteringShader(AbstractShader):
+    """A shader whose multiple scattering is Dual Scattering: radiance = the directly lit share of
+    its single scattering + its ``multiple_scattering``, the latter only where the static field
+    ``multiple`` (the lobes feeding it) is not empty."""
+
+    def radiance(self, params, geom: ShadingGeometry, table=None):
+        geom = broadcast_geometry(geom)
+        single = combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
+        return single + self.multiple_scattering(params, geom, table) if self.multiple else single
+
+    @abc.abstractmethod
+    def multiple_scattering(self, params, geom: ShadingGeometry, table=None):
+        """The multiple-scattering part of the radiance (combine_multiple), channels first."""

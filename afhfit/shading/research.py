@@ -46,7 +46,7 @@ import numpy as np
 from jax.scipy.special import i0e
 
 from . import dual_scattering as ds
-from .base import AbstractShader, ShadingGeometry, broadcast_geometry
+from .base import ShadingGeometry, broadcast_geometry
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 
 LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: the lobe axis P
@@ -325,7 +325,7 @@ def forward_scattering(params: ResearchParams, front_energy, theta_i, theta_r, v
 # ---------------------------------------------------------------- the shader
 
 
-class ResearchShader(AbstractShader):
+class ResearchShader(ds.DualScatteringShader):
     """Marschner single scattering plus Dual Scattering; the fields say which lobes are computed.
 
     ``single``: lobes of the single scattering; ``multiple``: lobes feeding Dual Scattering
@@ -354,11 +354,6 @@ class ResearchShader(AbstractShader):
             return None
         energies = lobe_energies(params, self.multiple)
         return energies, ds.dual_scattering_table(energies)
-
-    def radiance(self, params: ResearchParams, geom: ShadingGeometry, table=None):
-        geom = broadcast_geometry(geom)
-        single = ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
-        return single + self.multiple_scattering(params, geom, table) if self.multiple else single
 
     def multiple_scattering(self, params: ResearchParams, geom: ShadingGeometry, table=None):
         """Plain Dual Scattering (Zinke et al. 2008) on S, per unit irradiance, times ``intensity``."""
