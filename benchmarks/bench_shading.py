@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from afhfit.render.padding import size_class
 from afhfit.render.shade import shaded_sum
 from afhfit.shading import afc, geometry
 
@@ -63,7 +62,7 @@ def main():
     full = afc.AFCShader()
     single_only = afc.AFCShader(multiple=frozenset())
 
-    fragments = size_class(args.pairs // LIGHTS)  # padded as prepare_scene pads
+    fragments = args.pairs // LIGHTS
     rng = np.random.default_rng(1)
     pixel = jnp.asarray(np.sort(rng.integers(0, PIXELS, fragments)).astype(np.int32))
     weight = jnp.asarray(rng.uniform(0.0, 0.1, fragments).astype(np.float32))

@@ -11,7 +11,7 @@ and the per-device partial images are summed.
 
 from __future__ import annotations
 
-import math
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +19,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .prepare import FRAGMENT_AXIS, PreparedScene
 
-CHUNK_PAIRS = 1 << 15  # (fragment, light) pairs shaded together (a power of two: fragment counts are padded to one)
+CHUNK_PAIRS = 1 << 15  # (fragment, light) pairs shaded together
 
 
 def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:
@@ -28,28 +28,33 @@ def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: in
     The fragments are shaded a chunk of about CHUNK_PAIRS (fragment, light) pairs at a time, in a
     scan whose body reverse mode recomputes rather than stores: a chunk's intermediates stay in
     the cache, where shading all fragments at once streams every one of them through memory.
-    The shader's per-evaluation table is computed once, outside the scan. ``sharded_over``: the
-    mesh axis the fragments are split over, inside shard_map (each device's sum differs).
+    Chunks are sliced in place (no copy of the fragments); the remainder after the last whole
+    chunk is shaded after the scan. The shader's per-evaluation table is computed once, outside.
+    ``sharded_over``: the mesh axis the fragments are split over, inside shard_map (each
+    device's sum differs).
     """
-    lights = irradiance.shape[0]
-    target = max(CHUNK_PAIRS // lights, 1)
-    size = math.gcd(pixel.shape[0], target)  # fragments per chunk
-    if size < target // 16:  # a fragment count that is no padded size class: in one go
-        size = pixel.shape[0]
+    count, lights = pixel.shape[0], irradiance.shape[0]
+    size = max(min(CHUNK_PAIRS // lights, count), 1)  # fragments per chunk
     table = shader.multiple_scattering_table(params)
     emission = irradiance.T[:, None, :]  # (3, 1, L)
 
-    def add_chunk(image, chunk):
-        pixel, weight, geometry = chunk
-        radiance = shader.radiance(params, geometry, table)  # (3, size, L)
-        contribution = radiance * (weight[:, None] * emission)
-        return image.at[:, pixel].add(contribution, indices_are_sorted=True), None
+    @functools.partial(jax.checkpoint, static_argnums=(2,))
+    def add_chunk(image, start, size):
+        chunk = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, size), (pixel, weight, geometry))
+        pixels, weights, chunk_geometry = chunk
+        radiance = shader.radiance(params, chunk_geometry, table)  # (3, size, L)
+        contribution = radiance * (weights[:, None] * emission)
+        return image.at[:, pixels].add(contribution, indices_are_sorted=True)
 
-    chunks = jax.tree.map(lambda a: a.reshape((-1, size) + a.shape[1:]), (pixel, weight, geometry))
     image = jnp.zeros((3, n_pixels, lights), jnp.float32)
     if sharded_over is not None:
         image = jax.lax.pcast(image, sharded_over, to="varying")
-    return jax.lax.scan(jax.checkpoint(add_chunk), image, chunks)[0]
+    whole = count // size
+    starts = jnp.arange(whole, dtype=jnp.int32) * size
+    image = jax.lax.scan(lambda image, start: (add_chunk(image, start, size), None), image, starts)[0]
+    if count > whole * size:
+        image = add_chunk(image, whole * size, count - whole * size)
+    return image
 
 
 def render_linear(shader, params, prepared: PreparedScene) -> jax.Array:
