@@ -1,7 +1,8 @@
 """Shading benchmark: (fragment, light) evaluations per second of the artist-friendly shader.
 
 Full model (single + multiple scattering), float32, 10^6 pairs by default; forward and gradient
-(reverse mode, d sum(radiance) / d every control). Twice: as the renderer evaluates it
+(reverse mode, d sum(radiance) / d every control), the gradient also relative to the forward pass
+of what it differentiates. Twice: as the renderer evaluates it
 (render.shade.shaded_sum: chunks of pairs, summed into pixels, the gradient recomputing each
 chunk), and as one call of the shader on all pairs at once; then the parts apart, to show where
 the time goes. Prints a table and writes benchmarks/results/shading.json.
@@ -78,6 +79,7 @@ def main():
         "full, forward": eqx.filter_jit(lambda p, g: full.radiance(p, g)),
         "full, gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(full.radiance(p, g)))),
         "single scattering only, forward": eqx.filter_jit(lambda p, g: single_only.radiance(p, g)),
+        "single scattering only, gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(single_only.radiance(p, g)))),
         "multiple scattering only, forward": eqx.filter_jit(lambda p, g: full.multiple_scattering(p, g)),
         "multiple scattering tables only": eqx.filter_jit(lambda p: full.multiple_scattering_table(p)),
     }
@@ -89,16 +91,21 @@ def main():
         pairs = fragments * LIGHTS if renderer else args.pairs
         rows.append({"case": name, "pairs": pairs, "seconds": t,
                      "pairs_per_second": pairs / t if "tables" not in name else None})
-    # per pair, relative to the full model's forward pass on the same path (renderer or shader alone)
-    forward = {row["case"].split(",")[0]: row["seconds"] / row["pairs"] for row in rows[:4] if row["case"].endswith("forward")}
+    # per pair, relative to the full model's forward pass on the same path (renderer or shader
+    # alone); a gradient also relative to the forward pass of what it differentiates
+    forward = {row["case"].split(",")[0]: row["seconds"] / row["pairs"] for row in rows if row["case"].endswith("forward")}
     for row in rows:
         path = row["case"].split(",")[0]
-        row["relative_to_forward"] = row["seconds"] / (forward.get(path, forward["full"]) * row["pairs"])
+        full = path if "renderer" in path else "full"
+        row["relative_to_forward"] = row["seconds"] / (forward[full] * row["pairs"])
+        if row["case"].endswith("gradient"):
+            row["relative_to_own_forward"] = row["seconds"] / (forward[path] * row["pairs"])
 
-    print(f"{'case':40s} {'seconds':>9s} {'pairs/s':>10s} {'x forward':>9s}")
+    print(f"{'case':40s} {'seconds':>9s} {'pairs/s':>10s} {'x full fwd':>10s} {'x own fwd':>9s}")
     for row in rows:
         rate = f"{row['pairs_per_second']:.3g}" if row["pairs_per_second"] else "-"
-        print(f"{row['case']:40s} {row['seconds']:9.4f} {rate:>10s} {row['relative_to_forward']:9.2f}")
+        own = f"{row['relative_to_own_forward']:9.2f}" if "relative_to_own_forward" in row else f"{'-':>9s}"
+        print(f"{row['case']:40s} {row['seconds']:9.4f} {rate:>10s} {row['relative_to_forward']:10.2f} {own}")
     result = {
         "pairs": args.pairs,
         "dtype": "float32",

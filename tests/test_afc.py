@@ -4,6 +4,7 @@ import math
 
 import equinox as eqx
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -361,11 +362,54 @@ def test_gradients_match_finite_differences():
                 assert float(grad.ravel()[j]) == pytest.approx(float(fd), rel=1e-5, abs=1e-9), (k, j)
 
 
+@pytest.mark.parametrize("config", ["all", "no glints", "r only", "single only", "unlinked"])
+def test_written_out_derivative_matches_autodiff(config):
+    """AFCShader.radiance's custom JVP (pseudo_scattering_tangent) against autodiff of the same
+    radiance without it, in both modes, float64, over lit, shadowed and deeply buried points."""
+    rng = np.random.default_rng(3)
+    count = 64
+    values = dict(glint_intensity=1.5, glint_width=6.0, glint_angle_range=[25.0, 50.0], back_width=3.0, back_shift=2.0)
+    if config == "unlinked":
+        values["multiple_scattering"] = {"r_shift": -3.0, "tt_width": 6.0, "trt_color": [0.5, 0.4, 0.3]}
+    shader = {
+        "all": afc.AFCShader(),
+        "no glints": afc.AFCShader(single=frozenset({"r", "tt", "trt"})),
+        "r only": afc.AFCShader(single=frozenset({"r"}), multiple=frozenset({"r"})),
+        "single only": afc.AFCShader(multiple=frozenset()),
+        "unlinked": afc.AFCShader(),
+    }[config]
+    with jax.enable_x64(True):
+        p = in_float64(params(**values))
+        g = geometry(*(jnp.asarray(x) for x in (
+            rng.uniform(-1.5, 1.5, count), rng.uniform(-1.5, 1.5, count), rng.uniform(-math.pi, math.pi, count),
+            rng.choice([0.0, 0.3, 2.0, 50.0], count), rng.uniform(0, 1, count))))
+        weights = jnp.asarray(rng.normal(size=(3, count)))
+        written = lambda q: jnp.sum(weights * shader.radiance(q, g))
+        autodiff = lambda q: jnp.sum(weights * ds.DualScatteringShader.radiance(shader, q, g))
+        assert float(written(p)) == float(autodiff(p))
+        for ours, reference in zip(jax.tree_util.tree_leaves(jax.grad(written)(p)), jax.tree_util.tree_leaves(jax.grad(autodiff)(p))):
+            np.testing.assert_allclose(ours, reference, rtol=1e-10, atol=1e-12)
+        tangent = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=np.shape(x))), p)
+        ours, reference = jax.jvp(written, (p,), (tangent,))[1], jax.jvp(autodiff, (p,), (tangent,))[1]
+        assert float(ours) == pytest.approx(float(reference), rel=1e-10)
+
+
+def test_derivative_in_the_geometry_is_refused():
+    shader = afc.AFCShader()
+    with pytest.raises(NotImplementedError, match="geometry"):
+        jax.grad(lambda theta: jnp.sum(shader.radiance(params(), geometry(theta, 0.1, 0.5))))(0.2)
+
+
 # ---------------------------------------------------------------- static configuration
 
 
 def count_equations(shader, p, g):
-    return len(jax.make_jaxpr(lambda q: shader.radiance(q, g))(p).jaxpr.eqns)
+    """Equations of the traced radiance, counting those inside calls (the custom JVP's) too."""
+
+    def count(jaxpr):
+        return len(jaxpr.eqns) + sum(count(inner) for inner in jax.extend.core.subjaxprs(jaxpr))
+
+    return count(jax.make_jaxpr(lambda q: shader.radiance(q, g))(p).jaxpr)
 
 
 def test_components_fixed_off_leave_the_traced_graph():

@@ -19,7 +19,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .prepare import FRAGMENT_AXIS, PreparedScene
 
-CHUNK_PAIRS = 1 << 15  # (fragment, light) pairs shaded together
+CHUNK_PAIRS = 1 << 14  # (fragment, light) pairs shaded together
 
 
 def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:

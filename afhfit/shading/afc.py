@@ -15,11 +15,14 @@ would bleach the multiple scattering white.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from . import dual_scattering as ds
 from .base import ShadingGeometry, broadcast_geometry, channels, computed_apart
@@ -181,6 +184,64 @@ def pseudo_scattering(c: LobeControls, geom: ShadingGeometry, lobes=frozenset(LO
     return total * geom.inverse_cos2_theta_d
 
 
+def pseudo_scattering_tangent(c: LobeControls, dc: LobeControls, geom: ShadingGeometry, lobes=frozenset(LOBES + ("glints",))):
+    """The tangent of f'_s (eq. 12) for the tangent ``dc`` of the controls, written out (why:
+    AFCShader.radiance).
+
+    f'_s = sum_X C_X I_X h_X with h_X = M'_X N'_X / cos^2(theta_d), and for x = theta_h - alpha_X
+        dM'_X/dalpha_X = M'_X x / beta_X^2,   dM'_X/dbeta_X = M'_X x^2 / beta_X^3     (eq. 5)
+        dN'_TT/dgamma_TT = N'_TT (pi - |phi|)^2 / gamma_TT^3                          (eq. 7)
+    and, with u = G_angle - |phi| and G = g'(gamma_g^2, u) (eq. 9; N'_TRT = N'_TRT-G + I_g G),
+        dG/dgamma_g = G u^2 / gamma_g^3,   dG/dG_angle = -G u / gamma_g^2,
+    G_angle moving with the ends of glint_angle_range by (1 - r, r) for the strand's random r.
+    Every term is a channel-free feature times a (3,) tangent coefficient, summed as one matrix
+    product.
+    """
+    theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
+    abs_phi = jnp.abs(geom.phi)
+    features, coefficients = [], []  # (S) features, (3,) coefficients
+
+    def lobe(name, azimuthal):
+        """The rows of C_X I_X, alpha_X and beta_X; returns C_X I_X and M'_X / cos^2(theta_d)."""
+        color, intensity, shift, width = (getattr(c, f"{name}_{k}") for k in ("color", "intensity", "shift", "width"))
+        d_color, d_intensity, d_shift, d_width = (getattr(dc, f"{name}_{k}") for k in ("color", "intensity", "shift", "width"))
+        weight = color * intensity
+        x = theta_h - shift
+        m = longitudinal(theta_h, shift, width) * geom.inverse_cos2_theta_d
+        h = m * azimuthal
+        features.extend([h, h * x / width**2, h * (x / width) ** 2 / width])
+        coefficients.extend([d_color * intensity + color * d_intensity, weight * d_shift, weight * d_width])
+        return weight, m
+
+    if "r" in lobes:
+        lobe("r", azimuthal_r(geom))
+    if "tt" in lobes:
+        gamma = c.tt_azimuthal_width
+        n_tt = azimuthal_tt(geom.phi, gamma)
+        weight, m = lobe("tt", n_tt)
+        features.append(m * n_tt * ((math.pi - abs_phi) / gamma) ** 2 / gamma)
+        coefficients.append(weight * dc.tt_azimuthal_width)
+    if "trt" in lobes:
+        n_trt = azimuthal_trt_minus_glints(geom)
+        if "glints" not in lobes:
+            lobe("trt", n_trt)
+        else:
+            g_angle = glint_angle(c.glint_angle_range, geom.strand_random)
+            glint = unit_height_gaussian(g_angle - abs_phi, c.glint_width)
+            weight, m = lobe("trt", n_trt + c.glint_intensity * glint)
+            u, gamma, r = g_angle - abs_phi, c.glint_width, geom.strand_random
+            m_glint = m * glint
+            per_angle = -c.glint_intensity * m_glint * u / gamma**2
+            features.extend([m_glint, c.glint_intensity * m_glint * (u / gamma) ** 2 / gamma, per_angle * (1.0 - r), per_angle * r])
+            coefficients.extend([weight * dc.glint_intensity, weight * dc.glint_width,
+                                 weight * dc.glint_angle_range[0], weight * dc.glint_angle_range[1]])
+    if not features:
+        return jnp.zeros((3,) + jnp.shape(theta_h))
+    stacked = jnp.stack([jnp.reshape(f, -1) for f in features])  # (K, points)
+    tangent = jnp.einsum("kp,kc->cp", stacked, jnp.stack(coefficients))
+    return tangent.reshape((3,) + jnp.shape(theta_h))
+
+
 # ---------------------------------------------------------------- normalisation (eq. 13)
 
 
@@ -335,6 +396,22 @@ class AFCShader(ds.DualScatteringShader):
         multiple = _present_lobes(params.multiple_scattering_lobes, free if params.multiple is None else frozenset())
         return cls(single=single, multiple=multiple if ms_on else frozenset())
 
+    def radiance(self, params: AFCParams, geom: ShadingGeometry, table=None):
+        """Dual Scattering's radiance (ds.DualScatteringShader.radiance), with the derivative of its
+        single scattering written out (pseudo_scattering_tangent) rather than left to autodiff.
+
+        Reverse-mode autodiff fans the cotangent out through every intermediate of the lobes, and
+        XLA:CPU runs that as dozens of separate passes over each chunk of points; written out, the
+        tangent is one matrix product of per-point features. Measured on 10^6 pairs
+        (benchmarks/bench_shading.py): the gradient of the single scattering alone went from 6.4
+        to 2.4 forward passes. The multiple scattering keeps autodiff: a hand-written tangent of it
+        was no faster (its cost is the table lookups' scatters and the per-channel partials).
+        The geometry is not differentiated.
+        """
+        if table is None:
+            table = self.multiple_scattering_table(params)
+        return _radiance(self, params, table, broadcast_geometry(geom))
+
     def single_scattering(self, params: AFCParams, geom: ShadingGeometry):
         return pseudo_scattering(params.single, broadcast_geometry(geom), self.single)
 
@@ -366,6 +443,37 @@ class AFCShader(ds.DualScatteringShader):
         forward_adjust = channels(params.forward_color * params.forward_intensity, theta_h)
         f_scatter = forward_adjust * f_scatter * inverse_energy
         return ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.cos_theta_i)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _radiance(shader: AFCShader, params: AFCParams, table, geom: ShadingGeometry):
+    return ds.DualScatteringShader.radiance(shader, params, geom, table)
+
+
+def _radiance_jvp(shader: AFCShader, primals, tangents):
+    params, table, geom = primals
+    d_params, d_table, d_geom = tangents
+    if not all(_is_zero(t) for t in jax.tree.leaves(d_geom, is_leaf=_is_zero)):
+        raise NotImplementedError("the AFC shader's radiance is differentiable in its controls, not in its geometry")
+    d_params, d_table = _instantiate(d_params, params), _instantiate(d_table, table)
+    d_single = pseudo_scattering_tangent(params.single, d_params.single, geom, shader.single)
+    tangent = ds.combine_single(d_single, geom.hair_count, geom.cos_theta_i)  # linear in f_s
+    if shader.multiple:
+        multiple = lambda p, t: shader.multiple_scattering(p, geom, t)  # noqa: E731
+        tangent = tangent + jax.jvp(multiple, (params, table), (d_params, d_table))[1]
+    return _radiance(shader, params, table, geom), tangent
+
+
+_radiance.defjvp(_radiance_jvp, symbolic_zeros=True)  # symbolic zeros: to see that the geometry is constant
+
+
+def _is_zero(tangent) -> bool:
+    return isinstance(tangent, SymbolicZero)
+
+
+def _instantiate(tangents, primals):
+    """``tangents`` with every symbolic zero (an input not being differentiated) made an array."""
+    return jax.tree.map(lambda t, p: jnp.zeros_like(p) if _is_zero(t) else t, tangents, primals, is_leaf=_is_zero)
 
 
 # ---------------------------------------------------------------- preset values
