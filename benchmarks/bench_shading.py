@@ -70,42 +70,45 @@ def main():
     irradiance = jnp.ones((LIGHTS, 3), jnp.float32)
     g_fl = jax.tree.map(lambda x: x.reshape(fragments, LIGHTS), random_geometry(fragments * LIGHTS))
 
-    def rendered(p, g):
-        return shaded_sum(full, p, pixel, weight, g, irradiance, PIXELS)
+    def rendered(shader):
+        return lambda p, g: shaded_sum(shader, p, pixel, weight, g, irradiance, PIXELS)
 
+    def gradient(fn):
+        return eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(fn(p, g))))
+
+    # (path, model, mode): the renderer's path (chunks summed into pixels) or the shader alone on all pairs
     cases = {
-        "renderer (shaded_sum), forward": eqx.filter_jit(rendered),
-        "renderer (shaded_sum), gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(rendered(p, g)))),
-        "full, forward": eqx.filter_jit(lambda p, g: full.radiance(p, g)),
-        "full, gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(full.radiance(p, g)))),
-        "single scattering only, forward": eqx.filter_jit(lambda p, g: single_only.radiance(p, g)),
-        "single scattering only, gradient": eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(single_only.radiance(p, g)))),
-        "multiple scattering only, forward": eqx.filter_jit(lambda p, g: full.multiple_scattering(p, g)),
-        "multiple scattering tables only": eqx.filter_jit(lambda p: full.multiple_scattering_table(p)),
+        ("renderer", "full", "forward"): eqx.filter_jit(rendered(full)),
+        ("renderer", "full", "gradient"): gradient(rendered(full)),
+        ("renderer", "single scattering only", "forward"): eqx.filter_jit(rendered(single_only)),
+        ("renderer", "single scattering only", "gradient"): gradient(rendered(single_only)),
+        ("shader alone", "full", "forward"): eqx.filter_jit(full.radiance),
+        ("shader alone", "full", "gradient"): gradient(full.radiance),
+        ("shader alone", "single scattering only", "forward"): eqx.filter_jit(single_only.radiance),
+        ("shader alone", "multiple scattering only", "forward"): eqx.filter_jit(full.multiple_scattering),
+        ("shader alone", "multiple scattering tables", "forward"): eqx.filter_jit(full.multiple_scattering_table),
     }
     rows = []
-    for name, fn in cases.items():
-        renderer = "renderer" in name
-        fn_args = (params,) if "tables" in name else (params, g_fl if renderer else g)
+    for (path, model, mode), fn in cases.items():
+        tables = "tables" in model
+        fn_args = (params,) if tables else (params, g_fl if path == "renderer" else g)
         t = seconds(fn, *fn_args, repeats=args.repeats)
-        pairs = fragments * LIGHTS if renderer else args.pairs
-        rows.append({"case": name, "pairs": pairs, "seconds": t,
-                     "pairs_per_second": pairs / t if "tables" not in name else None})
-    # per pair, relative to the full model's forward pass on the same path (renderer or shader
-    # alone); a gradient also relative to the forward pass of what it differentiates
-    forward = {row["case"].split(",")[0]: row["seconds"] / row["pairs"] for row in rows if row["case"].endswith("forward")}
+        pairs = fragments * LIGHTS if path == "renderer" else args.pairs
+        rows.append({"case": f"{path}, {model}, {mode}", "path": path, "model": model, "mode": mode,
+                     "pairs": pairs, "seconds": t, "pairs_per_second": None if tables else pairs / t})
+    # per pair, relative to the full model's forward pass on the same path; a gradient also
+    # relative to the forward pass of what it differentiates
+    forward = {(row["path"], row["model"]): row["seconds"] / row["pairs"] for row in rows if row["mode"] == "forward"}
     for row in rows:
-        path = row["case"].split(",")[0]
-        full = path if "renderer" in path else "full"
-        row["relative_to_forward"] = row["seconds"] / (forward[full] * row["pairs"])
-        if row["case"].endswith("gradient"):
-            row["relative_to_own_forward"] = row["seconds"] / (forward[path] * row["pairs"])
+        row["relative_to_forward"] = row["seconds"] / (forward[row["path"], "full"] * row["pairs"])
+        if row["mode"] == "gradient":
+            row["relative_to_own_forward"] = row["seconds"] / (forward[row["path"], row["model"]] * row["pairs"])
 
-    print(f"{'case':40s} {'seconds':>9s} {'pairs/s':>10s} {'x full fwd':>10s} {'x own fwd':>9s}")
+    print(f"{'case':52s} {'seconds':>9s} {'pairs/s':>10s} {'x full fwd':>10s} {'x own fwd':>9s}")
     for row in rows:
         rate = f"{row['pairs_per_second']:.3g}" if row["pairs_per_second"] else "-"
         own = f"{row['relative_to_own_forward']:9.2f}" if "relative_to_own_forward" in row else f"{'-':>9s}"
-        print(f"{row['case']:40s} {row['seconds']:9.4f} {rate:>10s} {row['relative_to_forward']:10.2f} {own}")
+        print(f"{row['case']:52s} {row['seconds']:9.4f} {rate:>10s} {row['relative_to_forward']:10.2f} {own}")
     result = {
         "pairs": args.pairs,
         "dtype": "float32",

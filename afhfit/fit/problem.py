@@ -34,7 +34,7 @@ from .residuals import (
     ResidualFunctions,
     Residuals,
     brightness_ratio,
-    fragments_in,
+    BlockColumn,
     relative_rmse,
     residual_data,
     residual_functions,
@@ -121,9 +121,10 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
     shader = shader_for(kind, start, free)
     scale = brightness_ratio(np.asarray(render_images(shader, start, train.prepared)), train.references, train.mask)
     start = scaled_brightness(start, scale)
-    selection = sample_blocks(train.mask, 2 ** (settings.levels - 1), settings.pixels, settings.seed) if settings.pixels else None
+    block = 2 ** (settings.levels - 1)
+    column = BlockColumn.of(sample_blocks(train.mask, block, settings.pixels, settings.seed), block) if settings.pixels else None
     residuals_data = residual_data(canonical(train.prepared), train.references, train.mask, settings.levels,
-                                   settings.epsilon, selection)
+                                   settings.epsilon, column)
     stages = tuple(stage_weights(settings.levels))
     all_levels = (residuals_data, jnp.asarray(stages[-1]))
 
@@ -150,11 +151,11 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
         start_scale=scale,
         unseen=tuple(sorted(unseen, key=list(par.slots).index)),
         fit_data=data,
-        tracking=data.heldout if data.heldout is None or selection is None else on_blocks(data.heldout, selection),
+        tracking=data.heldout if data.heldout is None or column is None else on_blocks(data.heldout, column),
     )
 
 
-def on_blocks(split: Split, selection: np.ndarray) -> Split:
-    """``split`` restricted to the fit's pixel blocks (residuals.sample_blocks)."""
-    return Split(split.light_names, fragments_in(canonical(split.prepared), selection), split.references,
-                 split.mask & selection[None])
+def on_blocks(split: Split, column: BlockColumn) -> Split:
+    """``split`` restricted to the fit's pixel blocks (residuals.sample_blocks), as a column of them."""
+    return Split(split.light_names, column.scene(canonical(split.prepared)), column.images(split.references),
+                 column.images(split.mask[..., None])[..., 0])

@@ -23,9 +23,10 @@ any train light) and the rendered coverage >= 0.5. A pixel where only one image 
 something about the groom, not about the shading.
 
 Pixels. The fit compares a fixed random set of whole blocks (2^(levels-1) pixels square, mostly
-hair), about ``[fit] pixels`` pixels per light, and renders only the fragments inside them: the
-cost of an iteration then hardly grows with the image size, and a few thousand pixels per light
-determine a few dozen controls many times over. The report scores every hair pixel.
+hair), about ``[fit] pixels`` pixels per light, and renders only the fragments inside them, on a
+film made of those blocks (BlockColumn): the cost of an iteration then hardly grows with the
+image size, and a few thousand pixels per light determine a few dozen controls many times over.
+The report scores every hair pixel.
 
 Pyramid. Level k compares render and reference box-downsampled by 2^k (in linear radiance, then
 encoded). Coarse levels see local averages, which agree even where the rendered groom is only
@@ -146,12 +147,53 @@ def sample_blocks(mask: np.ndarray, block: int, pixels: int, seed: int) -> np.nd
     return selection
 
 
-def fragments_in(prepared, selection: np.ndarray):
-    """``prepared`` with only the fragments whose pixel is in ``selection`` (H, W): it renders
-    those pixels exactly (and the others dark) at a fraction of the cost."""
-    keep = np.flatnonzero(selection.reshape(-1)[np.asarray(prepared.pixel)])
-    subset = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[keep]), (prepared.pixel, prepared.weight, prepared.geometry))
-    return dataclasses.replace(prepared, pixel=subset[0], weight=subset[1], geometry=subset[2])
+@dataclass(frozen=True)
+class BlockColumn:
+    """The fit's pixel blocks (sample_blocks) stacked into a film one block wide: (K B) x B pixels
+    for K blocks of B x B.
+
+    Box-downsampling that film by a factor dividing B downsamples within each block, exactly as on
+    the whole image (the blocks are aligned to the coarsest level), and its size is that of the
+    compared pixels, not of the image: the residuals and their Jacobian (L, pixels, 3, n) then cost
+    what the blocks cost. (On the whole film, the dense image Jacobian took four fifths of an LM
+    iteration at 512 x 512.)
+    """
+
+    blocks: np.ndarray  # (K,) flat indices of the chosen blocks in the image's grid of blocks
+    block: int  # B
+    grid: tuple[int, int]  # blocks down and across the image
+
+    @classmethod
+    def of(cls, selection: np.ndarray, block: int) -> "BlockColumn":
+        """The blocks of ``selection`` (H, W), which is made of whole blocks."""
+        down, across = selection.shape[0] // block, selection.shape[1] // block
+        chosen = selection[: down * block, : across * block].reshape(down, block, across, block)[:, 0, :, 0]
+        return cls(np.flatnonzero(chosen), block, (down, across))
+
+    def images(self, images: np.ndarray) -> np.ndarray:
+        """(..., H, W, C) -> (..., K B, B, C): the blocks, top to bottom."""
+        (down, across), b = self.grid, self.block
+        *lead, _, _, channels = images.shape
+        tiles = images[..., : down * b, : across * b, :].reshape(*lead, down, b, across, b, channels)
+        tiles = np.moveaxis(tiles, -4, -3).reshape(*lead, down * across, b, b, channels)[..., self.blocks, :, :, :]
+        return tiles.reshape(*lead, self.blocks.size * b, b, channels)
+
+    def scene(self, prepared):
+        """``prepared`` on the column: only the fragments in the blocks, their pixels renumbered
+        (and sorted again, as the renderer expects)."""
+        (down, across), b = self.grid, self.block
+        slot = np.full(down * across, -1)
+        slot[self.blocks] = np.arange(self.blocks.size)
+        row, col = np.divmod(np.asarray(prepared.pixel), prepared.width)
+        inside = (row < down * b) & (col < across * b)
+        stacked = np.where(inside, slot[np.minimum(row // b, down - 1) * across + np.minimum(col // b, across - 1)], -1)
+        pixel = (stacked * b + row % b) * b + col % b
+        keep = np.flatnonzero(stacked >= 0)
+        keep = keep[np.argsort(pixel[keep], kind="stable")]
+        weight, geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[keep]), (prepared.weight, prepared.geometry))
+        alpha = self.images(np.asarray(prepared.alpha)[..., None])[..., 0]
+        return dataclasses.replace(prepared, pixel=jnp.asarray(pixel[keep].astype(np.int32)), weight=weight, geometry=geometry,
+                                   alpha=jnp.asarray(alpha), width=b, height=self.blocks.size * b)
 
 
 def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: Space) -> Level:
@@ -165,14 +207,15 @@ def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: 
 
 
 def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: int, epsilon: float,
-                  selection: np.ndarray | None = None) -> Residuals:
+                  column: BlockColumn | None = None) -> Residuals:
     """Everything the residuals need, computed once per scene: levels 1, 2, 4, ... 2^(levels-1),
     coarsest first. ``references`` (L, H, W, 3) and ``mask`` (L, H, W) are the train lights';
-    ``selection`` (sample_blocks) restricts the compared pixels, and the rendered fragments, to
-    a set of blocks."""
+    ``column`` (sample_blocks' blocks) restricts the compared pixels, and the rendered
+    fragments, to a set of blocks, rendered as a column of them."""
     space = residual_space(references, mask, epsilon)
-    if selection is not None:
-        mask, prepared = mask & selection[None], fragments_in(prepared, selection)
+    if column is not None:
+        prepared = column.scene(prepared)
+        references, mask = column.images(references), column.images(mask[..., None])[..., 0]
     factors = [2**k for k in reversed(range(levels))]
     built = tuple(pyramid_level(references, mask, f, space) for f in factors)
     return Residuals(prepared, fragment_chunks(prepared), built, space)

@@ -1,0 +1,65 @@
+"""The fit's residuals on a column of pixel blocks agree with the same residuals on the whole image."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import afhfit.render as rendering
+from afhfit.fit.jacobian import fragment_chunks
+from afhfit.fit.params import parametrisation
+from afhfit.fit.residuals import (
+    BlockColumn,
+    Residuals,
+    pyramid_level,
+    residual_data,
+    residual_functions,
+    residual_space,
+    sample_blocks,
+)
+from afhfit.shading import afc, shader_for
+
+from helpers import synthetic_prepared
+
+LEVELS, BLOCK = 3, 4
+
+
+def test_block_column_holds_the_blocks_top_to_bottom():
+    image = np.arange(2 * 12 * 8 * 1).reshape(2, 12, 8, 1)
+    selection = np.zeros((12, 8), bool)
+    selection[4:8, 0:4] = selection[0:4, 4:8] = True  # blocks (1, 0) and (0, 1)
+    column = BlockColumn.of(selection, BLOCK)
+    stacked = column.images(image)
+    assert stacked.shape == (2, 8, 4, 1)
+    np.testing.assert_array_equal(stacked[:, :4], image[:, 0:4, 4:8])  # block 1 of the raster order first
+    np.testing.assert_array_equal(stacked[:, 4:], image[:, 4:8, 0:4])
+
+
+def test_residuals_on_the_block_column_match_the_whole_image():
+    """Residuals and J^T J, J^T r (which do not depend on the order of the residuals) against the
+    whole image restricted to the same blocks, as the fit computed them before the column."""
+    prepared = synthetic_prepared(size=32, lights=2)
+    start = afc.params_from_values({}, "test")
+    truth = afc.params_from_values({"r_shift": -8.0, "tt_intensity": 0.9, "back_intensity": 1.4}, "test")
+    shader = shader_for("afc", start, frozenset({"r_shift", "tt_intensity", "back_intensity"}))
+    references = np.asarray(rendering.render_linear(shader, truth, prepared))
+    mask = np.repeat((np.asarray(prepared.alpha) > 0.5)[None], 2, 0)
+    selection = sample_blocks(mask, BLOCK, 160, seed=1)
+    assert 0 < selection.sum() < mask[0].sum()
+
+    on_column = residual_data(prepared, references, mask, LEVELS, 0.01, BlockColumn.of(selection, BLOCK))
+    space = residual_space(references, mask, 0.01)
+    whole = Residuals(prepared, fragment_chunks(prepared),
+                      tuple(pyramid_level(references, mask & selection[None], 2**k, space) for k in reversed(range(LEVELS))),
+                      space)
+    assert on_column.prepared.height * on_column.prepared.width == selection.sum()
+
+    par = parametrisation(start, frozenset({"r_shift", "tt_intensity", "back_intensity"}), shader)
+    functions = residual_functions(shader, par)
+    y = jnp.asarray(par.coordinates(start))
+    weights = jnp.ones(LEVELS)
+    r_column, j_column = jax.jit(functions.with_jacobian)(y, (on_column, weights))
+    r_whole, j_whole = jax.jit(functions.with_jacobian)(y, (whole, weights))
+    assert r_column.shape == r_whole.shape
+    np.testing.assert_allclose(np.sort(r_column), np.sort(r_whole), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(j_column.T @ j_column, j_whole.T @ j_whole, rtol=1e-4)
+    np.testing.assert_allclose(j_column.T @ r_column, j_whole.T @ r_whole, rtol=1e-4, atol=1e-4)
