@@ -31,10 +31,10 @@ from ..shading import shader_for
 from .data import FitData, Split
 from .params import Parametrisation, free_controls, parametrisation, scaled_brightness
 from .residuals import (
+    BlockColumn,
     ResidualFunctions,
     Residuals,
     brightness_ratio,
-    BlockColumn,
     relative_rmse,
     residual_data,
     residual_functions,

@@ -403,8 +403,8 @@ class AFCShader(ds.DualScatteringShader):
         Reverse-mode autodiff fans the cotangent out through every intermediate of the lobes, and
         XLA:CPU runs that as dozens of separate passes over each chunk of points; written out, the
         tangent is one matrix product of per-point features. Measured on 10^6 pairs
-        (benchmarks/bench_shading.py): the gradient of the single scattering alone went from 6.4
-        to 2.4 forward passes. The multiple scattering keeps autodiff: a hand-written tangent of it
+        (benchmarks/bench_shading.py, renderer path): the gradient of the single scattering alone
+        went from 6.4 to 2 of its forward passes, that of the full model from 8.4 to 7.5. The multiple scattering keeps autodiff: a hand-written tangent of it
         was no faster (its cost is the table lookups' scatters and the per-channel partials).
         The geometry is not differentiated.
         """
