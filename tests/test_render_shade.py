@@ -14,7 +14,7 @@ import pytest
 from afhfit.groom.strands import Groom
 from afhfit.render import prepare_scene, render_linear
 from afhfit.scene import scene_from_dict
-from afhfit.shading.base import AbstractShader
+from afhfit.shading.base import AbstractShader, channels
 
 SIZE = 48
 
@@ -29,7 +29,7 @@ class LambertShader(AbstractShader):
 
     def single_scattering(self, params, geom):
         theta_i = jnp.asarray(geom.theta_i)
-        return params["colour"].reshape((3,) + (1,) * theta_i.ndim) * jnp.ones_like(theta_i)
+        return channels(params["colour"], theta_i) * jnp.ones_like(theta_i)
 
     def radiance(self, params, geom, table=None):  # no per-evaluation table (AbstractShader's None)
         shade = jnp.cos(geom.theta_i) * jnp.exp(-params["absorption"] * geom.hair_count)

@@ -158,4 +158,4 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
 def on_blocks(split: Split, column: BlockColumn) -> Split:
     """``split`` restricted to the fit's pixel blocks (residuals.sample_blocks), as a column of them."""
     return Split(split.light_names, column.scene(canonical(split.prepared)), column.images(split.references),
-                 column.images(split.mask[..., None])[..., 0])
+                 column.planes(split.mask))

@@ -178,6 +178,10 @@ class BlockColumn:
         tiles = np.moveaxis(tiles, -4, -3).reshape(*lead, down * across, b, b, channels)[..., self.blocks, :, :, :]
         return tiles.reshape(*lead, self.blocks.size * b, b, channels)
 
+    def planes(self, planes: np.ndarray) -> np.ndarray:
+        """(..., H, W) -> (..., K B, B): :meth:`images` of single-channel arrays (masks, alpha)."""
+        return self.images(planes[..., None])[..., 0]
+
     def scene(self, prepared):
         """``prepared`` on the column: only the fragments in the blocks, their pixels renumbered
         (and sorted again, as the renderer expects)."""
@@ -185,13 +189,13 @@ class BlockColumn:
         slot = np.full(down * across, -1)
         slot[self.blocks] = np.arange(self.blocks.size)
         row, col = np.divmod(np.asarray(prepared.pixel), prepared.width)
-        inside = (row < down * b) & (col < across * b)
-        stacked = np.where(inside, slot[np.minimum(row // b, down - 1) * across + np.minimum(col // b, across - 1)], -1)
+        inside = (row < down * b) & (col < across * b)  # rows and columns beyond the last whole block: none
+        stacked = np.where(inside, slot[np.where(inside, (row // b) * across + col // b, 0)], -1)
         pixel = (stacked * b + row % b) * b + col % b
         keep = np.flatnonzero(stacked >= 0)
         keep = keep[np.argsort(pixel[keep], kind="stable")]
         weight, geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[keep]), (prepared.weight, prepared.geometry))
-        alpha = self.images(np.asarray(prepared.alpha)[..., None])[..., 0]
+        alpha = self.planes(np.asarray(prepared.alpha))
         return dataclasses.replace(prepared, pixel=jnp.asarray(pixel[keep].astype(np.int32)), weight=weight, geometry=geometry,
                                    alpha=jnp.asarray(alpha), width=b, height=self.blocks.size * b)
 
@@ -215,7 +219,7 @@ def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: in
     space = residual_space(references, mask, epsilon)
     if column is not None:
         prepared = column.scene(prepared)
-        references, mask = column.images(references), column.images(mask[..., None])[..., 0]
+        references, mask = column.images(references), column.planes(mask)
     factors = [2**k for k in reversed(range(levels))]
     built = tuple(pyramid_level(references, mask, f, space) for f in factors)
     return Residuals(prepared, fragment_chunks(prepared), built, space)

@@ -404,9 +404,10 @@ class AFCShader(ds.DualScatteringShader):
         XLA:CPU runs that as dozens of separate passes over each chunk of points; written out, the
         tangent is one matrix product of per-point features. Measured on 10^6 pairs
         (benchmarks/bench_shading.py, renderer path): the gradient of the single scattering alone
-        went from 6.4 to 2 of its forward passes, that of the full model from 8.4 to 7.5. The multiple scattering keeps autodiff: a hand-written tangent of it
-        was no faster (its cost is the table lookups' scatters and the per-channel partials).
-        The geometry is not differentiated.
+        went from 6.4 to 2 of its forward passes, that of the full model from 8.4 to 7.5. The
+        multiple scattering keeps autodiff: a hand-written tangent of it was no faster (its cost
+        is the table lookups' scatters and the per-channel partials). The geometry is not
+        differentiated (a derivative in it is refused).
         """
         if table is None:
             table = self.multiple_scattering_table(params)
@@ -456,12 +457,15 @@ def _radiance_jvp(shader: AFCShader, primals, tangents):
     if not all(_is_zero(t) for t in jax.tree.leaves(d_geom, is_leaf=_is_zero)):
         raise NotImplementedError("the AFC shader's radiance is differentiable in its controls, not in its geometry")
     d_params, d_table = _instantiate(d_params, params), _instantiate(d_table, table)
-    d_single = pseudo_scattering_tangent(params.single, d_params.single, geom, shader.single)
-    tangent = ds.combine_single(d_single, geom.hair_count, geom.cos_theta_i)  # linear in f_s
+    # ds.DualScatteringShader.radiance, each part computed once with its tangent
+    combine = lambda f: ds.combine_single(f, geom.hair_count, geom.cos_theta_i)  # noqa: E731 (linear in f)
+    radiance = combine(shader.single_scattering(params, geom))
+    tangent = combine(pseudo_scattering_tangent(params.single, d_params.single, geom, shader.single))
     if shader.multiple:
         multiple = lambda p, t: shader.multiple_scattering(p, geom, t)  # noqa: E731
-        tangent = tangent + jax.jvp(multiple, (params, table), (d_params, d_table))[1]
-    return _radiance(shader, params, table, geom), tangent
+        value, d_value = jax.jvp(multiple, (params, table), (d_params, d_table))
+        radiance, tangent = radiance + value, tangent + d_value
+    return radiance, tangent
 
 
 _radiance.defjvp(_radiance_jvp, symbolic_zeros=True)  # symbolic zeros: to see that the geometry is constant

@@ -9,8 +9,8 @@ Channels first. Every RGB quantity a shader computes per point is laid out (3, .
 channel before the points. XLA:CPU vectorises a fused per-point loop across the points only when
 the channel axis is outermost: with (..., 3) the three channels are interleaved in memory, LLVM
 turns down the strided vector stores, and the full artist-friendly shader ran 2.7x slower
-(benchmarks/bench_shading.py, 10^6 pairs: 0.068 s against 0.026 s). The renderer keeps the layout to its per-pixel sums; only
-``afhfit.scattering`` returns the CONTRACT's (..., 3).
+(benchmarks/bench_shading.py, 10^6 pairs: 0.068 s against 0.026 s). The renderer keeps the
+layout to its per-pixel sums; only ``afhfit.scattering`` returns the CONTRACT's (..., 3).
 """
 
 from __future__ import annotations

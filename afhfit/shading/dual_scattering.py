@@ -128,16 +128,18 @@ class PathToLight(eqx.Module):
     variance: Float[Array, "3 ..."]  # sigma_f^2 = n beta_f^2
 
 
-def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
-    """T_f, sigma_f^2 and directFraction for n = hair_count fibres in the way.
+def direct_fraction(hair_count):
+    """directFraction: 1 for a point lit directly (n = 0), blending to 0 at n >= 1 (the real-time
+    form of the model's shadow ray, so that images vary continuously with the counts)."""
+    return jnp.clip(1.0 - hair_count, 0.0, 1.0)
 
-    directFraction blends from 1 (n = 0) to 0 (n >= 1), the real-time form of the model's
-    shadow ray, so that images vary continuously with the counts.
-    """
+
+def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
+    """T_f, sigma_f^2 and directFraction (:func:`direct_fraction`) for n = hair_count fibres in the way."""
     n = hair_count
     log_a_f = jnp.log(jnp.maximum(a_f, 1e-30))  # a_f = 0: T_f = 0 for n > 0, 1 for n = 0
     return PathToLight(
-        direct_fraction=jnp.clip(1.0 - n, 0.0, 1.0),
+        direct_fraction=direct_fraction(n),
         transmittance=jnp.exp(n * log_a_f),
         variance=n * beta_f2,
     )
@@ -172,8 +174,7 @@ def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter
 
 def combine_single(f_direct, hair_count, cos_theta_i):
     """Without multiple scattering: the directly lit share of the single scattering, f_s cos(theta_i)."""
-    direct = jnp.clip(1.0 - hair_count, 0.0, 1.0)
-    return direct * f_direct * cos_theta_i
+    return direct_fraction(hair_count) * f_direct * cos_theta_i
 
 
 class DualScatteringShader(AbstractShader):
