@@ -3,7 +3,8 @@
 - :func:`comparison_figure`: for every light, reference | fit | difference, train and heldout
   labelled; images in the display space of report.py (the reference's exposure, sRGB), the
   difference as render minus reference in luminance, relative to the reference's display white.
-- :func:`convergence_figure`: loss and heldout error against solver seconds, one line per solver.
+- :func:`convergence_figure`: loss, heldout relative RMSE and heldout appearance error against
+  solver seconds, one line per solver.
 - :func:`study_figure`: per-light relative RMSE (4x4) of each shader, train and heldout apart, with
   each shader's fit time (the paper's Fig. 16 compares shaders on the same lights).
 """
@@ -50,22 +51,24 @@ def comparison_figure(rows: list[dict]) -> Figure:
 
 
 def convergence_figure(traces: list[dict]) -> Figure:
-    """``traces``: Trace.to_dict() per solver. Loss (log) and heldout error against solver seconds."""
-    figure = Figure(figsize=(9, 3.4), layout="constrained")
-    loss_axis, heldout_axis = figure.subplots(1, 2)
+    """``traces``: Trace.to_dict() per solver. Loss (log), heldout relative RMSE and heldout
+    appearance error (report.appearance_error) against solver seconds."""
+    figure = Figure(figsize=(13, 3.4), layout="constrained")
+    loss_axis, heldout_axis, appearance_axis = figure.subplots(1, 3)
     for trace in traces:
         colour = SOLVER_COLOURS.get(trace["solver"])
         label = SOLVER_TITLES.get(trace["solver"], trace["solver"])
         points = trace["iterations"]
         if points:
             loss_axis.plot([p["time"] for p in points], [p["loss"] for p in points], color=colour, label=label)
-        if trace["heldout"]:
-            heldout_axis.plot(
-                [p["time"] for p in trace["heldout"]], [p["error"] for p in trace["heldout"]], "o-", ms=3, color=colour, label=label
-            )
+        for axis, key in ((heldout_axis, "error"), (appearance_axis, "appearance")):
+            scored = [p for p in trace["heldout"] if p.get(key) is not None]
+            if scored:
+                axis.plot([p["time"] for p in scored], [p[key] for p in scored], "o-", ms=3, color=colour, label=label)
     loss_axis.set(yscale="log", xlabel="solver seconds", ylabel="loss 0.5 |r|^2 (train)", title="train loss")
     heldout_axis.set(xlabel="solver seconds", ylabel="relative RMSE", title="heldout error")
-    for axis in (loss_axis, heldout_axis):
+    appearance_axis.set(xlabel="solver seconds", ylabel="display RMSE (4x4 blocks)", title="heldout appearance error")
+    for axis in (loss_axis, heldout_axis, appearance_axis):
         axis.grid(alpha=0.3)
         if axis.lines:
             axis.legend(fontsize=8)

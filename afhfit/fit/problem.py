@@ -41,6 +41,7 @@ from .residuals import (
     sample_blocks,
     stage_weights,
 )
+from .report import appearance_error
 from .settings import FitSettings
 
 def render_images(shader, params, prepared) -> jnp.ndarray:
@@ -85,10 +86,20 @@ class Problem:
     def render(self, y, split: Split) -> np.ndarray:
         return np.asarray(render_images(self.shader, self.params(y), split.prepared))
 
-    def split_error(self, y, split: Split) -> float:
-        """Mean over the split's lights of the relative RMSE (residuals.relative_rmse) on its mask."""
+    def split_errors(self, y, split: Split) -> dict:
+        """Means over the split's lights of the relative RMSE (residuals.relative_rmse, "error")
+        and of the appearance error (report.appearance_error's 4x4 display RMSE, "appearance"),
+        on its mask; None where no light has a score."""
         images = self.render(y, split)
-        return float(np.mean([relative_rmse(images[k], split.references[k], split.mask[k]) for k in range(len(split.light_names))]))
+        lights = range(len(split.light_names))
+        relative = [relative_rmse(images[k], split.references[k], split.mask[k]) for k in lights]
+        appearance = [appearance_error(images[k], split.references[k], split.mask[k])["appearance_rmse"] for k in lights]
+        return {"error": _mean(relative), "appearance": _mean(appearance)}
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
 
 
 def normal_equations_function(residuals: ResidualFunctions) -> Callable:

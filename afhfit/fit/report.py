@@ -1,6 +1,6 @@
 """Scores per light, the fit report (report.json) and its printed table; ``afhfit eval``.
 
-Three errors per light, over the pixels that are hair in both images (residuals.hair_mask):
+Errors per light, over the pixels that are hair in both images (residuals.hair_mask):
 
 - relative RMSE, sqrt(sum |render - reference|^2 / sum |reference|^2) in linear RGB: the
   physical error, independent of exposure; also after 4 x 4 box-downsampling
@@ -10,6 +10,12 @@ Three errors per light, over the pixels that are hair in both images (residuals.
   99th percentile of the brightest channel over the hair is 1, clipped, sRGB encoded. That is what
   a person ranking renders against photographs compares (the paper's section 7.2); SSIM is taken
   over the hair's bounding box, so that the black background does not inflate it.
+
+- the appearance error (:func:`appearance_error`): on 4 x 4 block means, both images at the
+  display exposure above, clipped and sRGB encoded, the RMSE of the encoded values
+  (``appearance_rmse``) and the SSIM of their luma (``appearance_ssim``). Relative RMSE is ruled
+  by the darkest lights (a back light's few bright rim pixels over a dark body read 1.7-2 for
+  every shader); the appearance error weighs every light as it looks.
 
 Train and heldout lights are always reported apart: the heldout ones say whether the controls
 found hold under lighting the fit did not see.
@@ -27,8 +33,8 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 from ..errors import InputError
 from ..io.atomic import write_text_atomic
-from ..io.images import linear_to_srgb
-from .residuals import box_downsample, hair_mask, reference_coverage, relative_rmse
+from ..io.images import REC709_LUMINANCE, linear_to_srgb
+from .residuals import box_downsample, coarse_mask, hair_mask, reference_coverage, relative_rmse
 
 REPORT_FORMAT = "afhfit-fit-report"
 EVAL_FORMAT = "afhfit-eval-report"
@@ -36,6 +42,7 @@ REPORT_VERSION = 1
 DISPLAY_PERCENTILE = 99.0
 COARSE_FACTOR = 4
 SPLITS = ("train", "heldout")
+SCORES = ("relative_rmse", "relative_rmse_coarse", "appearance_rmse", "appearance_ssim", "psnr", "ssim")
 
 
 # ---------------------------------------------------------------- per-light scores
@@ -60,25 +67,58 @@ def bounding_box(mask: np.ndarray) -> tuple[slice, slice]:
     return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
 
 
-def light_scores(render: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> dict:
-    """relative_rmse, psnr (dB) and ssim of one light (module docstring)."""
+def windowed_ssim(reference: np.ndarray, render: np.ndarray, mask: np.ndarray) -> float:
+    """SSIM of two display images (H, W) or (H, W, 3) over the mask's bounding box (the black or
+    backdrop around the hair would inflate it), with a window of at most 7 pixels; NaN where the
+    box is under 3 pixels across."""
+    rows, cols = bounding_box(mask)
+    box_reference, box_render = reference[rows, cols], render[rows, cols]
+    side = min(box_render.shape[:2])
+    window = min(7, side if side % 2 else side - 1)
+    if window < 3:
+        return math.nan
+    channels = {"channel_axis": -1} if box_render.ndim == 3 else {}
+    return structural_similarity(box_reference, box_render, data_range=1.0, win_size=window, **channels)
+
+
+def appearance_error(render: np.ndarray, reference: np.ndarray, mask: np.ndarray,
+                     clipped: np.ndarray | None = None) -> dict:
+    """The appearance error of a render against its reference, both (H, W, 3) linear RGB, on the
+    pixels of ``mask`` (H, W):
+
+        D(x) = srgb(clip(e * box4(x), 0, 1)),   e = display_exposure(reference, mask)
+        appearance_rmse = sqrt(mean over masked blocks and channels of (D(render) - D(reference))^2)
+        appearance_ssim = SSIM(luma D(render), luma D(reference)),  luma = Rec. 709 weights
+
+    box4 is the 4 x 4 block mean (residuals.box_downsample), taken in linear radiance before
+    the exposure and the encoding; a block counts when at least half of it is masked and none of
+    it is ``clipped`` (residuals.coarse_mask). One exposure, the reference's, for both images:
+    scaling both by the same factor leaves the error unchanged, and a render k times too bright
+    is as wrong under any exposure of the pair. Values: 0 and 1 for identical images.
+    """
+    exposure = display_exposure(reference, mask)
+    coarse = [box_downsample(np.asarray(x, np.float64)[None], COARSE_FACTOR)[0] for x in (render, reference)]
+    blocks = coarse_mask(mask, COARSE_FACTOR, clipped)
+    shown_render, shown_reference = (display(x, exposure) for x in coarse)
+    if not blocks.any():
+        return {"appearance_rmse": None, "appearance_ssim": None}
+    rmse = float(np.sqrt(np.mean((shown_render[blocks] - shown_reference[blocks]) ** 2)))
+    ssim = windowed_ssim(shown_reference @ REC709_LUMINANCE, shown_render @ REC709_LUMINANCE, blocks)
+    return {"appearance_rmse": rmse, "appearance_ssim": _number(ssim)}
+
+
+def light_scores(render: np.ndarray, reference: np.ndarray, mask: np.ndarray, clipped: np.ndarray | None = None) -> dict:
+    """relative_rmse (full resolution and 4x4), psnr (dB), ssim and the appearance error of one
+    light (module docstring); ``clipped`` pixels (H, W) are left out of the coarse scores."""
     exposure = display_exposure(reference, mask)
     shown_render, shown_reference = display(render, exposure), display(reference, exposure)
     psnr = peak_signal_noise_ratio(shown_reference[mask], shown_render[mask], data_range=1.0) if mask.any() else math.nan
-    rows, cols = bounding_box(mask)
-    box_render, box_reference = shown_render[rows, cols], shown_reference[rows, cols]
-    side = min(box_render.shape[:2])
-    window = min(7, side if side % 2 else side - 1)
-    ssim = (
-        structural_similarity(box_reference, box_render, channel_axis=-1, data_range=1.0, win_size=window)
-        if window >= 3
-        else math.nan
-    )
+    ssim = windowed_ssim(shown_reference, shown_render, mask)
     coarse = [box_downsample(np.asarray(x, np.float64)[None], COARSE_FACTOR)[0] for x in (render, reference)]
-    coarse_mask = box_downsample(mask[None, ..., None].astype(np.float64), COARSE_FACTOR)[0, ..., 0] >= 0.5
     return {
         "relative_rmse": relative_rmse(render, reference, mask),
-        "relative_rmse_coarse": relative_rmse(coarse[0], coarse[1], coarse_mask),
+        "relative_rmse_coarse": relative_rmse(coarse[0], coarse[1], coarse_mask(mask, COARSE_FACTOR, clipped)),
+        **appearance_error(render, reference, mask, clipped),
         "psnr": _number(psnr),
         "ssim": _number(ssim),
     }
@@ -90,9 +130,12 @@ def _number(value) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def score_split(split_name: str, names, renders: np.ndarray, references: np.ndarray, masks: np.ndarray) -> list[dict]:
+def score_split(split_name: str, names, renders: np.ndarray, references: np.ndarray, masks: np.ndarray,
+                clipped: np.ndarray | None = None) -> list[dict]:
+    """light_scores of each light of a split; ``clipped`` (L, H, W) or None."""
     return [
-        {"name": name, "split": split_name, **light_scores(renders[k], references[k], masks[k])}
+        {"name": name, "split": split_name,
+         **light_scores(renders[k], references[k], masks[k], None if clipped is None else clipped[k])}
         for k, name in enumerate(names)
     ]
 
@@ -104,7 +147,7 @@ def summary(lights: list[dict]) -> dict:
         rows = [row for row in lights if row["split"] == split]
         out[split] = {
             key: (float(np.mean(values)) if (values := [row[key] for row in rows if row[key] is not None]) else None)
-            for key in ("relative_rmse", "relative_rmse_coarse", "psnr", "ssim")
+            for key in SCORES
         }
         out[split]["lights"] = len(rows)
     return out
@@ -118,15 +161,18 @@ def _cell(value, form: str) -> str:
 
 
 def format_table(lights: list[dict], summaries: dict) -> str:
-    """Per-light errors, train then heldout, each split with its mean."""
+    """Per-light errors, train then heldout, each split with its mean: relative RMSE (full and
+    4x4), the appearance error (4x4 display RMSE and luma SSIM), PSNR and SSIM."""
     width = max([len(row["name"]) for row in lights] + [12])
-    lines = [f"{'light':<{width}}  {'split':<8} {'rel. RMSE':>10} {'(4x4)':>8} {'PSNR dB':>8} {'SSIM':>7}"]
+    lines = [f"{'light':<{width}}  {'split':<8} {'rel. RMSE':>10} {'(4x4)':>8} {'appear.':>8} {'(SSIM)':>7} "
+             f"{'PSNR dB':>8} {'SSIM':>7}"]
     for split in SPLITS:
         rows = [row for row in lights if row["split"] == split]
         for label, row in [(row["name"], row) for row in rows] + ([(f"{split} mean", summaries[split])] if rows else []):
             lines.append(
                 f"{label:<{width}}  {split if row in rows else '':<8} {_cell(row['relative_rmse'], '10.4f')} "
-                f"{_cell(row['relative_rmse_coarse'], '8.4f')} {_cell(row['psnr'], '8.2f')} {_cell(row['ssim'], '7.4f')}"
+                f"{_cell(row['relative_rmse_coarse'], '8.4f')} {_cell(row['appearance_rmse'], '8.4f')} "
+                f"{_cell(row['appearance_ssim'], '7.4f')} {_cell(row['psnr'], '8.2f')} {_cell(row['ssim'], '7.4f')}"
             )
     return "\n".join(lines)
 

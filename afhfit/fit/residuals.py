@@ -70,6 +70,16 @@ def box_downsample(images, factor: int):
     return blocks.mean(axis=(-4, -2))
 
 
+def coarse_mask(mask: np.ndarray, factor: int, clipped: np.ndarray | None = None) -> np.ndarray:
+    """(..., H, W) -> (..., H/factor, W/factor) bool: blocks at least half masked and, where
+    ``clipped`` is given, holding no clipped pixel (a block mean over a clipped highlight says
+    only "at least this bright")."""
+    blocks = box_downsample(np.asarray(mask, np.float32)[..., None], factor)[..., 0] >= 0.5
+    if clipped is None:
+        return blocks
+    return blocks & ~(box_downsample(np.asarray(clipped, np.float32)[..., None], factor)[..., 0] > 0)
+
+
 def reference_coverage(references: np.ndarray, alphas: list, threshold: float) -> np.ndarray:
     """(L, H, W) coverage of the reference images: their alpha, or where they have none, the
     union over those lights of luminance > threshold x that image's 99th percentile."""

@@ -94,7 +94,7 @@ class Trace:
 
     solver: str
     iterations: list[dict] = field(default_factory=list)  # {"iteration", "time", "loss", "stage"}
-    heldout: list[dict] = field(default_factory=list)  # {"time", "error", "stage"}
+    heldout: list[dict] = field(default_factory=list)  # {"time", "error", "appearance", "stage"}
     compile_seconds: float = 0.0
     interrupted: bool = False
 
@@ -243,8 +243,9 @@ def run_stage(
 
 
 def record_heldout(trace: Trace, heldout: Callable, y: np.ndarray, clock: "SolverClock", stage: int):
-    """Heldout error at y, recorded at the current solver time (its own cost is not counted)."""
-    trace.heldout.append({"time": clock.seconds, "error": float(heldout(y)), "stage": stage})
+    """Heldout errors at y ({"error": relative RMSE, "appearance": 4x4 display RMSE}), recorded at
+    the current solver time (their own cost is not counted)."""
+    trace.heldout.append({"time": clock.seconds, **heldout(y), "stage": stage})
     clock.last_heldout = clock.seconds
 
 
@@ -299,7 +300,7 @@ def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -
     trace = Trace(name, compile_seconds=compiled.compile_seconds)
     clock = SolverClock()
     tracking = problem.tracking
-    heldout = (lambda y: problem.split_error(y, tracking)) if tracking is not None else None
+    heldout = (lambda y: problem.split_errors(y, tracking)) if tracking is not None else None
     stages = len(problem.stages)
 
     def stage(index: int, y_start):
