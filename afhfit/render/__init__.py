@@ -7,6 +7,8 @@ shade the fragments and sum them into images.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import numpy as np
 
@@ -18,6 +20,12 @@ __all__ = ["PreparedScene", "lights_of", "prepare_scene", "render", "render_line
 _render_jit = eqx.filter_jit(render_linear)
 
 
+def without_stats(prepared: PreparedScene) -> PreparedScene:
+    """``prepared`` less its stats: they are static (timings included), so a jitted function
+    given them would compile again for every preparation of the same scene."""
+    return dataclasses.replace(prepared, stats_items=())
+
+
 def render(scene, preset, light_names=None) -> dict[str, np.ndarray]:
     """Render ``preset`` (an afhfit.io.presets.Preset) under the scene's lights.
 
@@ -27,7 +35,7 @@ def render(scene, preset, light_names=None) -> dict[str, np.ndarray]:
 
     shader, params = shader_for(preset.shader, preset.params), preset.params
     prepared = prepare_scene(scene, light_names=light_names)
-    images = np.asarray(_render_jit(shader, params, prepared))
+    images = np.asarray(_render_jit(shader, params, without_stats(prepared)))
     alpha = np.asarray(prepared.alpha)[..., None]
     return {name: np.concatenate([images[k], alpha], axis=-1).astype(np.float32)
             for k, name in enumerate(prepared.light_names)}

@@ -3,7 +3,7 @@
 prepare_scene: groom -> fragments (visibility and coverage, fragments.py) -> per light the fibres
 between each fragment and the light (shadows.py) -> shading angles (geometry.py), placed on the
 local JAX devices with the fragment axis sharded. The fragments and each light's hair counts are
-cached on disk (npz under $AFHFIT_CACHE, default ~/.cache/afhfit), keyed by everything they
+cached on disk (cache.py: npz under $AFHFIT_CACHE, default ~/.cache/afhfit), keyed by everything they
 depend on: camera, groom (settings and file, or the arrays themselves), render settings, the
 light's direction and the source of the modules that compute them.
 """
@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -34,6 +33,7 @@ from ..shading.base import ShadingGeometry
 from . import camera as camera_module
 from . import fragments as fragments_module
 from . import shadows as shadows_module
+from .cache import Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
@@ -41,7 +41,6 @@ from .shadows import hair_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
 PROGRESS_SEGMENTS = 200_000  # grooms of at least this many points report each step on stderr
-FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "alpha")
 
 
 class PreparedScene(eqx.Module):
@@ -248,53 +247,6 @@ def _digest(*parts) -> str:
         h.update(len(data).to_bytes(8, "little"))
         h.update(data)
     return h.hexdigest()[:32]
-
-
-def cache_directory() -> Path:
-    return Path(os.environ.get("AFHFIT_CACHE") or Path.home() / ".cache" / "afhfit") / "render"
-
-
-class Cache:
-    """npz files: ``fragments-KEY.npz`` (arrays and stats) and ``counts-KEY.npz`` per light."""
-
-    def __init__(self, directory: Path):
-        self.directory = directory
-
-    def load_fragments(self, key: str) -> Fragments | None:
-        data = self._load(f"fragments-{key}.npz")
-        if data is None:
-            return None
-        return Fragments(stats=json.loads(str(data["stats"])), **{name: data[name] for name in FRAGMENT_FIELDS})
-
-    def save_fragments(self, key: str, frags: Fragments) -> None:
-        self._save(f"fragments-{key}.npz", stats=np.array(json.dumps(frags.stats)),
-                   **{name: getattr(frags, name) for name in FRAGMENT_FIELDS})
-
-    def load_counts(self, key: str) -> np.ndarray | None:
-        data = self._load(f"counts-{key}.npz")
-        return None if data is None else data["counts"]
-
-    def save_counts(self, key: str, counts: np.ndarray) -> None:
-        self._save(f"counts-{key}.npz", counts=counts)
-
-    def _load(self, name: str):
-        path = self.directory / name
-        try:
-            with np.load(path) as data:
-                return {k: data[k] for k in data.files}
-        except (OSError, ValueError, EOFError):
-            return None  # absent or unreadable: recompute (and overwrite)
-
-    def _save(self, name: str, **arrays) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(dir=self.directory, suffix=".tmp")
-        try:
-            with os.fdopen(handle, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(temporary, self.directory / name)  # atomic: readers never see half a file
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
 
 
 @contextmanager
