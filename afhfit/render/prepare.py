@@ -32,11 +32,13 @@ from ..scene import Light, Scene
 from ..shading.base import ShadingGeometry
 from . import camera as camera_module
 from . import fragments as fragments_module
+from . import shadow_rays as shadow_rays_module
 from . import shadows as shadows_module
 from .cache import Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
+from .shadow_rays import hairs_in_the_way, lit_directly
 from .shadows import hair_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -110,8 +112,10 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
 
             def counts_toward(j):
                 grid = grids[j].result() if j in grids and not grids[j].cancelled() else None
-                return hair_counts(g, lights[j].direction, settings.shadow_resolution,
-                                   frags.position, frags.tangent, frags.diameter, grid)
+                count = hair_counts(g, lights[j].direction, settings.shadow_resolution,
+                                    frags.position, frags.tangent, frags.diameter, grid)
+                lit = lit_directly(g, lights[j].direction, frags.position, frags.strand_id)
+                return hairs_in_the_way(lit, count)
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
                 for j, count in zip(missing, pool.map(counts_toward, missing)):
@@ -236,7 +240,7 @@ def scene_key(scene: Scene, groom: GroomSource) -> str:
         f"{camera.fov!r}:{camera.width}:{camera.height}",
         f"{settings.antialias}:{settings.min_weight!r}:{settings.shadow_resolution}",
         groom.identity(),
-        *(Path(m.__file__).read_bytes() for m in (camera_module, fragments_module, shadows_module)),
+        *(Path(m.__file__).read_bytes() for m in (camera_module, fragments_module, shadows_module, shadow_rays_module)),
     )
 
 

@@ -1,0 +1,71 @@
+"""Shadow rays against the fibres: analytic cases, and agreement with Mitsuba's own intersector."""
+
+import numpy as np
+import pytest
+
+from afhfit.groom.strands import Groom
+from afhfit.render.shadow_rays import hairs_in_the_way, lit_directly
+from test_render_shadows import LIGHT, points_on, strands, wavy_groom
+
+DIAMETER = 0.01
+
+
+def crossing_pair(offset: float) -> tuple[Groom, np.ndarray, np.ndarray]:
+    """Fibre 0 along x through the origin; fibre 1 along z, 0.2 toward the light from the origin
+    and ``offset`` (in fibre radii) aside from the light's line through it. Returns the groom, a
+    point on fibre 0 at the origin and its tangent."""
+    w = LIGHT
+    aside = np.cross(w, [0.0, 0.0, 1.0])
+    aside /= np.linalg.norm(aside)
+    centre = -0.2 * w + offset * 0.5 * DIAMETER * aside
+    along_x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
+    along_z = centre + np.linspace(-0.5, 0.5, 5)[:, None] * [0.0, 0.0, 1.0]
+    return strands(np.stack([along_x, along_z]), DIAMETER), np.zeros((1, 3))
+
+
+@pytest.mark.parametrize("offset, lit", [(0.0, False), (0.8, False), (1.2, True), (-1.2, True), (3.0, True)])
+def test_a_fibre_in_front_blocks_the_light_within_its_radius(offset, lit):
+    groom, point = crossing_pair(offset)
+    result = lit_directly(groom, LIGHT, point, np.zeros(1, np.int32))
+    assert bool(result[0]) == lit
+
+
+@pytest.mark.parametrize("degrees_from_light", [90.0, 30.0, 5.0, 1.0, 0.0])
+def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
+    """Even with the light nearly along the fibre, and at its bends."""
+    w = LIGHT
+    across = np.cross(w, [0.0, 1.0, 0.0])
+    across /= np.linalg.norm(across)
+    angle = np.radians(degrees_from_light)
+    direction = np.cos(angle) * w + np.sin(angle) * across
+    s = np.linspace(-0.5, 0.5, 9)[:, None]
+    bent = s * direction + 0.05 * s**2 * np.cross(direction, across)  # gently curved
+    groom = strands(bent[None], DIAMETER)
+    points, _, ids = points_on(groom, 50, np.random.default_rng(0))
+    assert lit_directly(groom, LIGHT, points, ids).all()
+
+
+def test_hair_counts_are_zero_exactly_where_lit():
+    lit = np.array([True, False, False, True])
+    n = hairs_in_the_way(lit, np.array([0.7, 0.2, 3.5, 0.0]))
+    np.testing.assert_array_equal(n, [0.0, 1.0, 3.5, 0.0])
+
+
+def test_agrees_with_mitsubas_intersector(tmp_path):
+    """The same rays, cast by Mitsuba against its round ``linearcurve`` fibres (the path tracer's
+    own shadow test; a ray starting inside a fibre does not meet its wall): the ribbons facing the
+    light must give the same answer wherever the ray does not graze a fibre's edge."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    from afhfit.reference.mitsuba import curve_file
+
+    groom = wavy_groom(n_strands=400, diameter=0.02)
+    rng = np.random.default_rng(1)
+    points, _, ids = points_on(groom, 1500, rng)
+    ours = lit_directly(groom, LIGHT, points, ids)
+    scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve",
+                                                     "filename": str(curve_file(groom, tmp_path))}})
+    theirs = np.array([not scene.ray_test(mi.Ray3f(mi.Point3f(*map(float, p)), mi.Vector3f(*map(float, -LIGHT))))
+                       for p in points])
+    assert 0.2 < theirs.mean() < 0.8  # the test says something: both outcomes are common
+    assert np.mean(ours == theirs) > 0.97, (ours.mean(), theirs.mean())
