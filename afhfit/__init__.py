@@ -5,6 +5,7 @@ The public API (CONTRACT.md, "Python API")::
     scene = afhfit.load_scene("scene.toml")
     preset = afhfit.load_preset("preset.json")          # or afhfit.default_preset("afc")
     images = afhfit.render(scene, preset)               # {light name: float32 (H, W, 4)}
+    passes = afhfit.render_passes(scene, preset)        # {light: {"direct", "multiple", <lobe>: (H, W, 3), "A"}}
     result = afhfit.fit(scene, shader="afc")            # result.preset, result.report
     f = afhfit.scattering(preset, theta_i, theta_r, phi)
 
@@ -23,7 +24,8 @@ import importlib
 import sys
 import types
 
-__all__ = ["Preset", "default_preset", "fit", "load_preset", "load_scene", "render", "save_preset", "scattering"]
+__all__ = ["Preset", "default_preset", "fit", "load_preset", "load_scene", "render", "render_passes", "save_preset",
+           "scattering"]
 
 _LAZY = {  # public name -> module it lives in
     "load_scene": "afhfit.scene",
@@ -31,6 +33,7 @@ _LAZY = {  # public name -> module it lives in
     "load_preset": "afhfit.io.presets",
     "default_preset": "afhfit.io.presets",
     "save_preset": "afhfit.io.presets",
+    "render_passes": "afhfit.render",
 }
 _CALLABLE_SUBPACKAGES = ("render", "fit")
 

@@ -53,20 +53,36 @@ def run_study(args) -> int:
 
 
 def run_render(args) -> int:
-    """Render every light of the scene with the preset: ``DIR/<light>.exr``, linear RGBA."""
-    from .io.images import write_image
+    """Render every light of the scene with the preset: ``DIR/<light>.exr``, linear RGBA; with
+    ``--passes`` also ``DIR/passes/<light>.exr`` (:func:`pass_channels`)."""
+    from .io.images import write_exr_channels, write_image
     from .io.presets import load_preset
     from .scene import load_scene
 
     scene = load_scene(args.scene)
     preset = load_preset(args.preset)
     out = output_directory(args.out)
-    render = lazy_command("afhfit.render", "render")
-    images = render(scene, preset)  # every image is in memory before the first file is written
+    # every image is in memory before the first file is written
+    if args.passes:
+        images, passes = lazy_command("afhfit.render", "render_and_passes")(scene, preset)
+    else:
+        images, passes = lazy_command("afhfit.render", "render")(scene, preset), {}
     for name, image in images.items():
         write_image(out / f"{name}.exr", image)
         print(out / f"{name}.exr")
+    if passes:
+        folder = output_directory(out / "passes")
+        for name, light_passes in passes.items():
+            write_exr_channels(folder / f"{name}.exr", pass_channels(light_passes))
+            print(folder / f"{name}.exr")
     return 0
+
+
+def pass_channels(passes: dict) -> dict:
+    """{"direct": (H, W, 3), ..., "A": (H, W)} -> the EXR channels {"direct.R": (H, W), ..., "A": ...}."""
+    channels = {f"{name}.{channel}": image[..., k] for name, image in passes.items() if name != "A"
+                for k, channel in enumerate("RGB")}
+    return {**channels, "A": passes["A"]}
 
 
 def run_export(args) -> int:
@@ -132,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("scene", metavar="SCENE", help="scene file (TOML)")
     render.add_argument("--preset", required=True, metavar="PRESET", help="preset file (JSON, TOML or USD)")
     render.add_argument("--out", required=True, metavar="DIR", help="output directory: DIR/<light>.exr")
+    render.add_argument("--passes", action="store_true",
+                        help="also write DIR/passes/<light>.exr: direct, multiple and per-lobe RGB, and A")
     render.set_defaults(run=run_render)
 
     evaluate = commands.add_parser("eval", parents=[debug], help="score a preset against the references")

@@ -146,6 +146,26 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
         _write_pixels(temporary, spec, pixels, path)
 
 
+def write_exr_channels(path: str | Path, channels: dict[str, np.ndarray]) -> None:
+    """Write named (H, W) planes to the EXR file ``path`` as float32 channels (zip compression),
+    atomically, e.g. {"direct.R": ..., "A": ...}; "A" is marked as the alpha channel. (OpenEXR
+    lists a file's channels in name order, whatever order they are given in.)"""
+    path = Path(path)
+    names = list(channels)
+    planes = [np.asarray(channels[name], dtype=np.float32) for name in names]
+    if path.suffix.lower() != ".exr" or not planes or any(p.ndim != 2 or p.shape != planes[0].shape for p in planes):
+        raise ValueError(f"write_exr_channels: expected a .exr path and (H, W) planes of one shape, got {path}, "
+                         f"{[p.shape for p in planes]}")
+    height, width = planes[0].shape
+    spec = oiio.ImageSpec(width, height, len(names), oiio.FLOAT)
+    spec.attribute("compression", "zip")
+    spec.channelnames = tuple(names)
+    if "A" in names:
+        spec.alpha_channel = names.index("A")
+    with atomic_output(path) as temporary:
+        _write_pixels(temporary, spec, np.stack(planes, axis=-1), path)
+
+
 def _png_pixels(image: np.ndarray) -> np.ndarray:
     """Premultiplied linear float -> straight sRGB uint8."""
     image = np.nan_to_num(image.astype(np.float64), nan=0.0, posinf=1.0, neginf=0.0)

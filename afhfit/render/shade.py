@@ -6,7 +6,8 @@
 with L_r = shader.radiance(params, geometry) the outgoing radiance per unit irradiance and E_l the
 light's RGB irradiance. Everything else was computed once by :func:`prepare_scene`. Over several
 local devices the fragment axis is sharded (prepare_scene padded it with zero-weight fragments)
-and the per-device partial images are summed.
+and the per-device partial images are summed. render_passes_linear sums, in the same pass over
+the fragments, each single-scattering lobe lit directly and the multiple scattering apart.
 """
 
 from __future__ import annotations
@@ -25,28 +26,37 @@ CHUNK_PAIRS = 1 << 14  # (fragment, light) pairs shaded together
 def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:
     """sum_f weight_f E_l L_r(f, l) per pixel, channels first as the shaders give it: (3, n_pixels, L).
 
+    The shader's per-evaluation table is computed once, outside the chunks (:func:`chunked_sum`).
+    ``sharded_over``: the mesh axis the fragments are split over, inside shard_map (each
+    device's sum differs).
+    """
+    table = shader.multiple_scattering_table(params)
+    shade = lambda chunk_geometry: shader.radiance(params, chunk_geometry, table)  # noqa: E731
+    return chunked_sum(shade, 3, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+
+
+def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:
+    """sum_f weight_f E_l shade(f, l) per pixel: (rows, n_pixels, L), for ``shade`` giving
+    (rows, size, L) on a chunk of the geometry (rows: 3 colour channels per image it gives).
+
     The fragments are shaded a chunk of about CHUNK_PAIRS (fragment, light) pairs at a time, in a
     scan whose body reverse mode recomputes rather than stores: a chunk's intermediates stay in
     the cache, where shading all fragments at once streams every one of them through memory.
     Chunks are sliced in place (no copy of the fragments); the remainder after the last whole
-    chunk is shaded after the scan. The shader's per-evaluation table is computed once, outside.
-    ``sharded_over``: the mesh axis the fragments are split over, inside shard_map (each
-    device's sum differs).
+    chunk is shaded after the scan.
     """
     count, lights = pixel.shape[0], irradiance.shape[0]
     size = max(min(CHUNK_PAIRS // lights, count), 1)  # fragments per chunk
-    table = shader.multiple_scattering_table(params)
-    emission = irradiance.T[:, None, :]  # (3, 1, L)
+    emission = jnp.tile(irradiance.T, (rows // 3, 1))[:, None, :]  # (rows, 1, L): each image's RGB
 
     @functools.partial(jax.checkpoint, static_argnums=(2,))
     def add_chunk(image, start, size):
         chunk = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, size), (pixel, weight, geometry))
         pixels, weights, chunk_geometry = chunk
-        radiance = shader.radiance(params, chunk_geometry, table)  # (3, size, L)
-        contribution = radiance * (weights[:, None] * emission)
+        contribution = shade(chunk_geometry) * (weights[:, None] * emission)  # (rows, size, L)
         return image.at[:, pixels].add(contribution, indices_are_sorted=True)
 
-    image = jnp.zeros((3, n_pixels, lights), jnp.float32)
+    image = jnp.zeros((rows, n_pixels, lights), jnp.float32)
     if sharded_over is not None:
         image = jax.lax.pcast(image, sharded_over, to="varying")
     whole = count // size
@@ -57,6 +67,41 @@ def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: in
     return image
 
 
+def summed_over_devices(partial_sum, params, prepared: PreparedScene) -> jax.Array:
+    """``partial_sum(params, pixel, weight, geometry, irradiance, sharded_over)`` of the prepared
+    fragments, over the local devices: shard_map splits the fragment axis (prepare_scene made it
+    a multiple of the device count) and the per-device sums are added."""
+    devices = jax.local_devices()
+    arrays = (prepared.pixel, prepared.weight, prepared.geometry, prepared.irradiance)
+    if len(devices) == 1:
+        return partial_sum(params, *arrays, None)
+    mesh = Mesh(devices, (FRAGMENT_AXIS,))
+    shard = PartitionSpec(FRAGMENT_AXIS)
+
+    def on_device(params, pixel, weight, geometry, irradiance):
+        return jax.lax.psum(partial_sum(params, pixel, weight, geometry, irradiance, FRAGMENT_AXIS), FRAGMENT_AXIS)
+
+    return jax.shard_map(
+        on_device, mesh=mesh, in_specs=(PartitionSpec(), shard, shard, shard, PartitionSpec()),
+        out_specs=PartitionSpec(),
+    )(params, *arrays)
+
+
+def as_images(summed: jax.Array, prepared: PreparedScene) -> jax.Array:
+    """(rows, n_pixels, L) channels first -> (rows / 3, L, H, W, 3): one RGB image per light and row triple."""
+    rows, lights = summed.shape[0], len(prepared.light_names)
+    images = jnp.transpose(summed.reshape(rows // 3, 3, -1, lights), (0, 3, 2, 1))
+    return images.reshape(rows // 3, lights, prepared.height, prepared.width, 3)
+
+
+def with_background(images: jax.Array, prepared: PreparedScene) -> jax.Array:
+    """``images`` (..., H, W, 3) + background * (1 - alpha), where the background is not black."""
+    if not any(prepared.background):
+        return images
+    uncovered = (1.0 - prepared.alpha)[..., None]
+    return images + uncovered * jnp.asarray(prepared.background, jnp.float32)
+
+
 def render_linear(shader, params, prepared: PreparedScene) -> jax.Array:
     """Linear RGB images (L, H, W, 3) float32 of the prepared lights; differentiable in ``params``.
 
@@ -64,24 +109,53 @@ def render_linear(shader, params, prepared: PreparedScene) -> jax.Array:
     device count (shard_map splits it evenly).
     """
     n_pixels = prepared.width * prepared.height
-    devices = jax.local_devices()
-    if len(devices) > 1:
-        mesh = Mesh(devices, (FRAGMENT_AXIS,))
-        shard = PartitionSpec(FRAGMENT_AXIS)
 
-        def partial_sum(params, pixel, weight, geometry, irradiance):
-            partial = shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels, FRAGMENT_AXIS)
-            return jax.lax.psum(partial, FRAGMENT_AXIS)
+    def partial_sum(params, pixel, weight, geometry, irradiance, sharded_over):
+        return shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
 
-        summed = jax.shard_map(
-            partial_sum, mesh=mesh, in_specs=(PartitionSpec(), shard, shard, shard, PartitionSpec()),
-            out_specs=PartitionSpec(),
-        )(params, prepared.pixel, prepared.weight, prepared.geometry, prepared.irradiance)
-    else:
-        summed = shaded_sum(shader, params, prepared.pixel, prepared.weight, prepared.geometry,
-                            prepared.irradiance, n_pixels)
-    images = jnp.transpose(summed, (2, 1, 0)).reshape(len(prepared.light_names), prepared.height, prepared.width, 3)
-    if any(prepared.background):
-        uncovered = (1.0 - prepared.alpha)[None, :, :, None]
-        images = images + uncovered * jnp.asarray(prepared.background, jnp.float32)
-    return images.astype(jnp.float32)
+    images = as_images(summed_over_devices(partial_sum, params, prepared), prepared)[0]
+    return with_background(images, prepared).astype(jnp.float32)
+
+
+def pass_layout(shader, params, prepared: PreparedScene) -> tuple[tuple[str, ...], bool]:
+    """(the single-scattering lobes of ``shader``, in its order; whether it has multiple
+    scattering), from the shapes of its ``direct_lobes`` and ``multiple_radiance`` (traced on
+    one fragment, never computed)."""
+    one = jax.tree.map(lambda a: a[:1], prepared.geometry)
+    lobes = []  # filled while tracing: a dict that comes back through eval_shape has its keys sorted
+    jax.eval_shape(lambda g: lobes.extend(shader.direct_lobes(params, g)), one)
+    multiple = jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one)
+    return tuple(lobes), multiple is not None
+
+
+def render_passes_linear(shader, params, prepared: PreparedScene) -> dict[str, jax.Array]:
+    """The render split into passes, {name: (L, H, W, 3) float32}, in one pass over the fragments:
+
+        <lobe>    each single-scattering lobe lit directly (shader.direct_lobes)
+        direct    their sum: the single scattering lit directly by the light
+        multiple  the rest (shader.multiple_radiance; zero, not computed, where the shader has
+                  none), and the background where it is not black
+
+    so that direct + multiple is :func:`render_linear`'s image.
+    """
+    n_pixels = prepared.width * prepared.height
+    lobes, has_multiple = pass_layout(shader, params, prepared)
+    rows = 3 * (len(lobes) + has_multiple)
+
+    def partial_sum(params, pixel, weight, geometry, irradiance, sharded_over):
+        table = shader.multiple_scattering_table(params)
+
+        def shade(g):
+            direct = shader.direct_lobes(params, g)
+            parts = [direct[name] for name in lobes]
+            return jnp.concatenate(parts + [shader.multiple_radiance(params, g, table)] * has_multiple, axis=0)
+
+        return chunked_sum(shade, rows, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+
+    empty = jnp.zeros((len(prepared.light_names), prepared.height, prepared.width, 3), jnp.float32)
+    images = as_images(summed_over_devices(partial_sum, params, prepared), prepared) if rows else None
+    passes = {name: images[k] for k, name in enumerate(lobes)}
+    direct = sum(passes.values(), empty)
+    multiple = images[len(lobes)] if has_multiple else empty
+    out = {"direct": direct, "multiple": with_background(multiple, prepared), **passes}
+    return {name: image.astype(jnp.float32) for name, image in out.items()}

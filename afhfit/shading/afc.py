@@ -177,6 +177,22 @@ def single_scattering_components(c: LobeControls, geom: ShadingGeometry, lobes=f
     return out
 
 
+def glints_component(c: LobeControls, geom: ShadingGeometry):
+    """f'_G = C_TRT I_TRT M'_TRT N'_G: the glints' share of f'_TRT (eq. 10 split at its sum)."""
+    theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
+    n_g = azimuthal_glints(geom.phi, glint_angle(c.glint_angle_range, geom.strand_random), c.glint_intensity, c.glint_width)
+    return component(c.trt_color, c.trt_intensity, longitudinal(theta_h, c.trt_shift, c.trt_width), n_g)
+
+
+def pseudo_scattering_lobes(c: LobeControls, geom: ShadingGeometry, lobes=frozenset(LOBES + ("glints",))):
+    """{X: f'_X / cos^2(theta_d)}, eq. 12 term by term with the glints apart from TRT (eq. 10
+    split at its sum): r, tt, trt, glints, those asked for. They sum to :func:`pseudo_scattering`."""
+    parts = single_scattering_components(c, geom, lobes - {"glints"})
+    if "trt" in lobes and "glints" in lobes:
+        parts["glints"] = glints_component(c, geom)
+    return {name: f * geom.inverse_cos2_theta_d for name, f in parts.items()}
+
+
 def pseudo_scattering(c: LobeControls, geom: ShadingGeometry, lobes=frozenset(LOBES + ("glints",))):
     """f'_s = sum_X f'_X / cos^2(theta_d) (eq. 12), the cosine floored (lobes.COS2_THETA_D_FLOOR)."""
     parts = single_scattering_components(c, geom, lobes)
@@ -415,6 +431,12 @@ class AFCShader(ds.DualScatteringShader):
 
     def single_scattering(self, params: AFCParams, geom: ShadingGeometry):
         return pseudo_scattering(params.single, broadcast_geometry(geom), self.single)
+
+    def single_scattering_lobes(self, params: AFCParams, geom: ShadingGeometry):
+        return pseudo_scattering_lobes(params.single, broadcast_geometry(geom), self.single)
+
+    def multiple_radiance(self, params: AFCParams, geom: ShadingGeometry, table=None):
+        return self.multiple_scattering(params, geom, table) if self.multiple else None
 
     def multiple_scattering_table(self, params: AFCParams):
         """Dual Scattering's tables for f'_s^norm and the normaliser: once per evaluation, not per point."""

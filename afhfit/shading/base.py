@@ -111,3 +111,24 @@ class AbstractShader(eqx.Module):
         """Outgoing radiance per unit irradiance of a directional light: f cos(theta_i), with
         self-shadowing and multiple scattering where the shader has them; channels first.
         ``table``: ``multiple_scattering_table(params)``, computed here when not given."""
+
+    def single_scattering_lobes(self, params, geom: ShadingGeometry) -> dict[str, Float[Array, "3 ..."]]:
+        """f_s lobe by lobe, {lobe name: its term}, channels first: the terms whose sum is
+        ``single_scattering`` (the render passes' per-lobe images). Default: one lobe, "single"."""
+        return {"single": self.single_scattering(params, geom)}
+
+    def direct_lobes(self, params, geom: ShadingGeometry) -> dict[str, Float[Array, "3 ..."]]:
+        """Each lobe of ``single_scattering_lobes`` lit directly by the light, through
+        dual_scattering.combine_single: the function by which ``radiance`` lights the single
+        scattering (a shader that lights it otherwise overrides this). They sum to the directly
+        lit part of ``radiance``."""
+        from . import dual_scattering as ds  # it builds on this module
+
+        geom = broadcast_geometry(geom)
+        lobes = self.single_scattering_lobes(params, geom)
+        return {name: ds.combine_single(f, geom.hair_count, geom.cos_theta_i) for name, f in lobes.items()}
+
+    def multiple_radiance(self, params, geom: ShadingGeometry, table=None) -> Float[Array, "3 ..."] | None:
+        """The rest of ``radiance`` beside the directly lit single scattering (``direct_lobes``),
+        or None where the shader has none (the default): not computed, zero."""
+        return None

@@ -158,6 +158,10 @@ class ProductionShader(AbstractShader):
         parts = components(params, geom, self.components)
         return sum(parts.values()) if parts else jnp.zeros((3,) + broadcast_geometry(geom).phi.shape)
 
+    def single_scattering_lobes(self, params: ProductionParams, geom: ShadingGeometry):
+        """{component: its term of f}: diffuse, specular, secondary, rim, those computed."""
+        return components(params, geom, self.components)
+
     def radiance(self, params: ProductionParams, geom: ShadingGeometry, table=None):
         geom = broadcast_geometry(geom)
         return ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)

@@ -348,6 +348,15 @@ class ResearchShader(ds.DualScatteringShader):
             return jnp.zeros((3,) + broadcast_geometry(geom).theta_i.shape)
         return jnp.moveaxis(sum(scattering_components(params, geom, self.single).values()), -1, 0)
 
+    def single_scattering_lobes(self, params: ResearchParams, geom: ShadingGeometry):
+        """{p: its term of S} for r, tt, trt and residual (p >= 3), channels first."""
+        if not self.single:
+            return {}
+        return {name: jnp.moveaxis(f, -1, 0) for name, f in scattering_components(params, geom, self.single).items()}
+
+    def multiple_radiance(self, params: ResearchParams, geom: ShadingGeometry, table=None):
+        return self.multiple_scattering(params, geom, table) if self.multiple else None
+
     def multiple_scattering_table(self, params: ResearchParams):
         """The lobe energies and Dual Scattering's tables: once per evaluation, not per point."""
         if not self.multiple:
