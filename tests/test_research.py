@@ -116,15 +116,17 @@ def test_azimuthal_term_normalised_and_its_back_mass(beta_n):
 
 
 def reference_scattering(theta_i, theta_r, phi, eta, sigma_a, alpha, beta_m, beta_n):
-    """S written out as pbrt-v4's HairBxDF::f loop, in float64 numpy, independent of our code:
-    the light's side (theta_i, h) parametrises A_p and N_p and carries the tilt rotation, whose
-    sign puts R at theta_h = -alpha; averaged over h by the same Gauss-Legendre rule."""
+    """S written out as Mitsuba's hair eval (pbrt-v4's HairBxDF::f loop), in float64 numpy,
+    independent of our code: the camera's side (theta_r, h) parametrises A_p and N_p and carries
+    the tilt rotation (reframe_with_scales: -2 alpha, alpha, 4 alpha), the sum has no cosine and
+    is S cos(theta_i); averaged over h by the same Gauss-Legendre rule."""
     from scipy.special import i0
 
     v0 = (0.726 * beta_m + 0.812 * beta_m**2 + 3.7 * beta_m**20) ** 2
     v = [v0, v0 / 4, 4 * v0, 4 * v0]
     s = math.sqrt(math.pi / 8) * (0.265 * beta_n + 1.194 * beta_n**2 + 5.372 * beta_n**22)
-    sin_i, cos_i, sin_r, cos_r = math.sin(theta_i), math.cos(theta_i), math.sin(theta_r), math.cos(theta_r)
+    # Mitsuba's eval with si.wi the camera: its "incident" side is theta_r, its wo the light
+    sin_i, cos_i, sin_r, cos_r = math.sin(theta_r), math.cos(theta_r), math.sin(theta_i), math.cos(theta_i)
 
     def mp(sin_a, cos_a, var):
         return math.exp(-sin_a * sin_r / var) * i0(cos_a * cos_r / var) / (2 * var * math.sinh(1 / var))
@@ -148,7 +150,7 @@ def reference_scattering(theta_i, theta_r, phi, eta, sigma_a, alpha, beta_m, bet
         f = fr_dielectric(cos_i * math.cos(gamma_i))
         a = [f * np.ones(3), (1 - f) ** 2 * T, (1 - f) ** 2 * T**2 * f]
         a.append(a[2] * f * T / (1 - T * f))
-        for p, k in zip(range(3), (2, -1, -4)):
+        for p, k in zip(range(3), (-2, 1, 4)):
             sin_a = sin_i * math.cos(k * alpha) + cos_i * math.sin(k * alpha)
             cos_a = abs(cos_i * math.cos(k * alpha) - sin_i * math.sin(k * alpha))
             dphi = phi - (2 * p * gamma_t - 2 * gamma_i + p * math.pi)
@@ -158,7 +160,7 @@ def reference_scattering(theta_i, theta_r, phi, eta, sigma_a, alpha, beta_m, bet
                 dphi += 2 * math.pi
             total += 0.5 * w * mp(sin_a, cos_a, v[p]) * a[p] * trimmed_logistic(dphi)
         total += 0.5 * w * mp(sin_i, cos_i, v[3]) * a[3] / (2 * math.pi)
-    return total
+    return total / cos_r
 
 
 def test_single_scattering_is_pbrts_hair_function_averaged_over_h():
@@ -191,38 +193,41 @@ def test_white_furnace_table(values):
     np.testing.assert_allclose(energies.absorbed, 0.0, atol=1e-7)
 
 
-def brute_force_energies(shader, p, theta_i, n_theta=361, n_phi=721):
-    """(total, front) = int S cos(theta_r) dtheta_r dphi over all / over |phi| > pi/2, float64 Simpson."""
-    theta_r = np.linspace(-math.pi / 2, math.pi / 2, n_theta)
+def brute_force_energies(shader, p, theta, n_theta=361, n_phi=721):
+    """(total, front) = int S cos(theta_i) domega_i = int S cos^2(theta_i) dtheta_i dphi over all /
+    over |phi| > pi/2, the view at inclination theta, float64 Simpson: the function's energy in
+    its (Mitsuba's) normalisation, over the light's directions."""
+    theta_i = np.linspace(-math.pi / 2, math.pi / 2, n_theta)
     phi = np.linspace(-math.pi, math.pi, n_phi)
-    TR, PH = np.meshgrid(theta_r, phi, indexing="ij")
+    TI, PH = np.meshgrid(theta_i, phi, indexing="ij")
     with jax.enable_x64(True):
-        s = np.asarray(single(shader, in_float64(p), geometry64(theta_i, TR, PH)))  # (3, theta_r, phi)
-    weighted = s * np.cos(TR)
-    total = integrate.simpson(integrate.simpson(weighted, x=phi, axis=2), x=theta_r, axis=1)
+        s = np.asarray(single(shader, in_float64(p), geometry64(TI, theta, PH)))  # (3, theta_i, phi)
+    weighted = s * np.cos(TI) ** 2
+    total = integrate.simpson(integrate.simpson(weighted, x=phi, axis=2), x=theta_i, axis=1)
     front_phi = np.where(np.abs(phi) > math.pi / 2, 1.0, 0.0)
     front_phi[np.isclose(np.abs(phi), math.pi / 2)] = 0.5
-    front = integrate.simpson(integrate.trapezoid(weighted * front_phi[None, None, :], x=phi, axis=2), x=theta_r, axis=1)
+    front = integrate.simpson(integrate.trapezoid(weighted * front_phi[None, None, :], x=phi, axis=2), x=theta_i, axis=1)
     return total, front
 
 
-@pytest.mark.parametrize("theta_i", [-60.0, 0.0, 30.0, 84.0])
-def test_brute_force_energy_of_single_scattering_is_one_without_absorption(theta_i):
+@pytest.mark.parametrize("theta_r", [-60.0, 0.0, 30.0, 84.0])
+def test_brute_force_energy_of_single_scattering_is_one_without_absorption(theta_r):
     p = params(absorption=CLEAR)
-    total, _ = brute_force_energies(research.ResearchShader(), p, theta_i * DEG)
+    total, _ = brute_force_energies(research.ResearchShader(), p, theta_r * DEG)
     np.testing.assert_allclose(total, 1.0, atol=0.05)
     np.testing.assert_allclose(total, 1.0, atol=1e-3)
 
 
-@pytest.mark.parametrize("k", [30, 45, 60])  # table nodes: theta_i = -30, 0, 30 degrees
+@pytest.mark.parametrize("k", [30, 45, 60])  # table nodes: theta = -30, 0, 30 degrees
 def test_table_energies_are_those_of_the_single_scattering(k):
-    """With absorption: a_f + a_b and a_f from the closed forms = the brute-force integrals of S."""
+    """With absorption: a_f + a_b and a_f from the closed forms = the brute-force integrals of S
+    over the light's directions for a view at the table's inclination."""
     p = params(cuticle_tilt=5.0)
     shader = research.ResearchShader()
     with jax.enable_x64(True):
         _, table = table_of(shader, in_float64(p))
-    theta_i = float(ds.TABLE_THETA_I[k])
-    total, front = brute_force_energies(shader, p, theta_i, n_phi=1441)
+    theta = float(ds.TABLE_THETA_I[k])
+    total, front = brute_force_energies(shader, p, theta, n_phi=1441)
     np.testing.assert_allclose(total, table.a_f[k] + table.a_b[k], rtol=2e-3)
     np.testing.assert_allclose(front, table.a_f[k], rtol=5e-3)
 
@@ -257,17 +262,19 @@ def test_reciprocal_on_the_mirror_cone_without_tilt():
 
 
 def test_lobes_peak_at_their_tilted_cones():
-    """Low roughness: R, TT, TRT peak at theta_h = -alpha, alpha/2, 2 alpha, the residual at 0."""
+    """Low roughness: R, TT, TRT peak at theta_h = alpha, -alpha/2, -2 alpha (Mitsuba's sign), the
+    residual at 0. Scanned over the light's inclination for a fixed view, where A_p stays put (it
+    is the camera's), on the radiance S cos(theta_i) (Mitsuba's eval)."""
     alpha = 5.0
     p = params(cuticle_tilt=alpha, longitudinal_roughness=0.05)
-    theta_i = 0.2
-    theta_r = jnp.linspace(-1.0, 0.6, 16001)
+    theta_r = 0.2
+    theta_i = jnp.linspace(-1.0, 0.6, 16001)
     parts = components(p, geometry(theta_i, theta_r, 1.0))
-    expected = {"r": -alpha, "tt": alpha / 2, "trt": 2 * alpha, "residual": 0.0}
+    expected = {"r": alpha, "tt": -alpha / 2, "trt": -2 * alpha, "residual": 0.0}
     for name, part in parts.items():
-        theta_h = (theta_i + float(theta_r[int(jnp.argmax(part[:, 0]))])) / 2
+        theta_h = (theta_r + float(theta_i[int(jnp.argmax(part[:, 0] * jnp.cos(theta_i)))])) / 2
         assert theta_h / DEG == pytest.approx(expected[name], abs=0.1), name
-    np.testing.assert_allclose(research.lobe_shifts(jnp.float32(alpha * DEG)) / DEG, [-5, 2.5, 10, 0], rtol=1e-6)
+    np.testing.assert_allclose(research.lobe_shifts(jnp.float32(alpha * DEG)) / DEG, [5, -2.5, -10, 0], rtol=1e-6)
 
 
 def test_r_lobe_is_colourless_and_absorption_darkens_the_others():

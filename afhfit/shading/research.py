@@ -6,32 +6,35 @@ HairBxDF (Chiang et al. 2016): d'Eon et al. 2011's longitudinal term M_p, the at
 the paths p = 0 (R), 1 (TT), 2 (TRT) from Fresnel and absorption, a residual p >= 3 term, and a
 logistic azimuthal term N_p around Marschner's exit azimuth Phi(p, h). The renderer's fibres are
 thinner than a pixel, so the shader returns the function averaged over the offset h across the
-fibre (Gauss-Legendre, H_NODES nodes):
+fibre (Gauss-Legendre, H_NODES nodes). It is Mitsuba 3's ``hair`` BSDF exactly (CONTRACT.md: the
+controls mean what Mitsuba's mean), whose eval, for a camera ray at offset h, is
+sum_p M_p A_p N_p with no cosine, the radiance per unit irradiance of a directional light
+(afhfit/reference/fibre.py; checked against Mitsuba renders of a single fibre). Mitsuba
+parametrises h, A_p, gamma_t and the cuticle tilt by the *camera's* direction, and the camera
+samples h uniformly, so with the renderer's radiance S cos(theta_i) (combine_single):
 
-    S(theta_i, theta_r, phi) = 1/2 int_{-1}^{1} sum_p M_p(theta_i, theta_r) A_p(h) N_p(phi - Phi(p, h)) dh,
+    S(theta_i, theta_r, phi) cos(theta_i)
+        = 1/2 int_{-1}^{1} sum_p M_p(theta_r + k_p alpha, theta_i) A_p(h, theta_r) N_p(phi - Phi(p, h, theta_r)) dh,
 
-per unit solid angle, so that the energy int S cos(theta_r) dtheta_r dphi is the h-average of
-sum_p A_p, which is 1 without absorption (the white furnace).
+S per unit solid angle. This function is not reciprocal: it is normalised over the *light's*
+directions, int S cos(theta_i) domega_i = the h-average of sum_p A_p(h, theta_r), 1 without
+absorption for every view (the white furnace Mitsuba's path tracer conserves; every M_p
+integrates to 1 over theta_i), while int S cos(theta_r) domega_r is ~1/cos(theta_i).
 
-Choices, where pbrt and Marschner differ:
-- A_p, gamma_t and the path length use the *light's* inclination theta_i and offset h (Marschner's
-  incident parametrisation; pbrt uses the outgoing direction). M_p is tilted on the light's side
-  too. Then every M_p integrates to exactly 1 over theta_r, and the lobe energies that Dual
-  Scattering needs are 1D integrals over h, exact to quadrature precision.
-- The cuticle tilt rotates the light's inclination by 2 alpha, -alpha, -4 alpha for R, TT, TRT
-  (pbrt's sin2kAlpha / cos2kAlpha rotation, written with angles, cos folded to |cos| as pbrt
-  does), so the lobes peak at theta_h = -alpha, alpha/2, 2 alpha: the sign of Marschner's
-  alpha_R < 0 and of the afc shader's default r_shift. (pbrt's rotation has the opposite sign
-  convention; Marschner's own TRT shift is 3 alpha/2 where pbrt's rotation gives 2 alpha.)
+- The cuticle tilt rotates the camera's inclination by k_p alpha = -2 alpha, alpha, 4 alpha for R,
+  TT, TRT (Mitsuba's reframe_with_scales, pbrt's sin2kAlpha / cos2kAlpha rotation, written with
+  angles, cos folded to |cos|), so the lobes peak at theta_h = alpha, -alpha/2, -2 alpha with
+  Mitsuba's sign of ``scale_tilt``: a positive tilt moves R toward the tip (theta > 0).
 - ``absorption`` is pbrt's sigma_a: the transmittance of one crossing is
   exp(-sigma_a 2 cos(gamma_t) / cos(theta_t)), i.e. per unit fibre radius as the chord is written
   (pbrt's documentation calls the value "with respect to the diameter"); the same numbers as pbrt
   and Mitsuba take, and as the pigment formula of MODEL-NOTES.md gives.
 
 Multiple scattering is dual_scattering.py driven by this function's own lobe energies (the front
-and back halves of each p), shifts (above) and variances (v_p / 4 in theta_h), computed in the
-traced graph on dual_scattering.TABLE_THETA_I; the combination is the plain model's (no adjusts,
-no normalisation: the function already conserves energy).
+and back halves of each p, in the normalisation above: what a fibre passes on of what reaches it
+along a path at inclination theta, as Mitsuba's path tracer carries it), shifts (above) and
+variances (v_p / 4 in theta_h), computed in the traced graph on dual_scattering.TABLE_THETA_I;
+the combination is the plain model's (no adjusts, no normalisation: the energies conserve).
 """
 
 from __future__ import annotations
@@ -50,11 +53,12 @@ from .base import ShadingGeometry, broadcast_geometry
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 
 LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: the lobe axis P
-TILT_ROTATION = (2.0, -1.0, -4.0, 0.0)  # theta_i' = theta_i + k_p alpha (pbrt's 2k alpha terms)
-H_NODES = 16  # Gauss-Legendre nodes over the fibre offset h in [-1, 1]
+TILT_ROTATION = (-2.0, 1.0, 4.0, 0.0)  # theta_r' = theta_r + k_p alpha (Mitsuba's reframe_with_scales)
+H_NODES = 32  # Gauss-Legendre nodes over the camera's offset h in [-1, 1] (16: up to 15% off Mitsuba at grazing views, 24: 2%, 32: 0.5%)
 _H, _H_WEIGHTS = np.polynomial.legendre.leggauss(H_NODES)
 SQRT_PI_OVER_8 = math.sqrt(math.pi / 8.0)
 RATIO_FLOOR = 1e-18  # of 1 - T f in attenuations (its square stays a normal float32)
+COS_THETA_I_FLOOR = 1e-6  # S = (S cos theta_i) / cos theta_i: finite at exact grazing (float32 cos(pi/2) < 0)
 
 # Blond hair: eumelanin 0.3, pheomelanin 0.1 through the pigment formula of MODEL-NOTES.md.
 EUMELANIN_SIGMA_A = (0.419, 0.697, 1.37)
@@ -107,10 +111,10 @@ def logistic_scale(beta_n):
 # ---------------------------------------------------------------- longitudinal term M_p
 
 
-def tilted_inclination(theta_i, k, alpha):
-    """theta_i' = theta_i + k alpha, folded back into [-pi/2, pi/2]: pbrt's rotation
+def tilted_inclination(theta, k, alpha):
+    """theta' = theta + k alpha, folded back into [-pi/2, pi/2]: Mitsuba's (pbrt's) rotation
     sin theta' = sin theta cos(k alpha) + cos theta sin(k alpha), cos theta' -> |cos theta'|."""
-    t = theta_i + k * alpha
+    t = theta + k * alpha
     return jnp.where(t > math.pi / 2, math.pi - t, jnp.where(t < -math.pi / 2, -math.pi - t, t))
 
 
@@ -128,10 +132,11 @@ def longitudinal(theta_i, theta_r, v):
 
 
 def lobe_longitudinals(theta_i, theta_r, alpha, variance):
-    """M_p for every lobe, the light's inclination tilted per lobe: (..., P)."""
+    """M_p(theta_r + k_p alpha, theta_i) for every lobe, the camera's inclination tilted per lobe
+    (Mitsuba's eval): (..., P)."""
     k = jnp.asarray(TILT_ROTATION, dtype=jnp.result_type(alpha))
-    tilted = tilted_inclination(jnp.asarray(theta_i)[..., None], k, alpha)
-    return longitudinal(tilted, jnp.asarray(theta_r)[..., None], variance)
+    tilted = tilted_inclination(jnp.asarray(theta_r)[..., None], k, alpha)
+    return longitudinal(tilted, jnp.asarray(theta_i)[..., None], variance)
 
 
 # ---------------------------------------------------------------- attenuation A_p
@@ -235,7 +240,8 @@ def azimuthal_back_mass(exit_phi, s):
 
 
 class FibreCrossing(eqx.Module):
-    """What the light from inclination theta_i does at each Gauss-Legendre offset h_j (..., H)."""
+    """What a path at inclination theta (the camera's, Mitsuba's parametrisation) does at each
+    Gauss-Legendre offset h_j (..., H)."""
 
     weight: jnp.ndarray  # (H,) w_j / 2: the h-average
     attenuation: jnp.ndarray  # (..., H, P, 3) A_p(h_j)
@@ -243,12 +249,12 @@ class FibreCrossing(eqx.Module):
     exit_azimuth: jnp.ndarray  # (..., H, P - 1) Phi(p, h_j) for p = 0, 1, 2
 
 
-def fibre_crossing(params: ResearchParams, theta_i) -> FibreCrossing:
-    dtype = jnp.result_type(params.ior, jnp.asarray(theta_i))
+def fibre_crossing(params: ResearchParams, theta) -> FibreCrossing:
+    dtype = jnp.result_type(params.ior, jnp.asarray(theta))
     h = jnp.asarray(_H, dtype)
-    theta_i = jnp.asarray(theta_i, dtype)
-    gamma_i, gamma_t, cos_theta_t = refraction(theta_i, h, params.ior)
-    f, one_minus_f = fresnel(jnp.cos(theta_i)[..., None] * jnp.cos(gamma_i), params.ior)
+    theta = jnp.asarray(theta, dtype)
+    gamma_i, gamma_t, cos_theta_t = refraction(theta, h, params.ior)
+    f, one_minus_f = fresnel(jnp.cos(theta)[..., None] * jnp.cos(gamma_i), params.ior)
     T, one_minus_T = crossing_transmittance(params.absorption, gamma_t, cos_theta_t)
     attenuation, absorbed = attenuations(f, one_minus_f, T, one_minus_T)
     exits = jnp.stack([exit_azimuth(p, gamma_i, gamma_t) for p in range(3)], axis=-1)
@@ -264,12 +270,14 @@ def azimuthal_factors(params: ResearchParams, crossing: FibreCrossing, phi):
 
 
 def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=frozenset(LOBES)):
-    """{lobe: intensity M_p N_p-averaged} for the lobes asked for: the terms of S, RGB (..., 3) as
-    the quadrature over h lays them out (single_scattering moves the channels first)."""
+    """{lobe: intensity M_p (A_p N_p h-averaged) / cos(theta_i)} for the lobes asked for: the terms
+    of S, RGB (..., 3) as the quadrature over h lays them out (single_scattering moves the channels
+    first). h, A_p and the tilt are the camera's (theta_r), as in Mitsuba's eval."""
     geom = broadcast_geometry(geom)
-    crossing = fibre_crossing(params, geom.theta_i)
+    crossing = fibre_crossing(params, geom.theta_r)
     variance = longitudinal_variance(params.longitudinal_roughness)
     m = lobe_longitudinals(geom.theta_i, geom.theta_r, params.cuticle_tilt, variance)  # (..., P)
+    m = m / jnp.maximum(geom.cos_theta_i, COS_THETA_I_FLOOR)[..., None]  # S, not S cos(theta_i)
     n = azimuthal_factors(params, crossing, geom.phi)  # (..., P, 3)
     terms = params.intensity * m[..., None] * n
     return {name: terms[..., k, :] for k, name in enumerate(LOBES) if name in lobes}
@@ -279,14 +287,16 @@ def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=f
 
 
 def lobe_shifts(alpha):
-    """alpha_p in theta_h: -k_p alpha / 2, i.e. -alpha, alpha/2, 2 alpha, 0 (the peaks of M_p)."""
+    """alpha_p in theta_h: -k_p alpha / 2, i.e. alpha, -alpha/2, -2 alpha, 0 (the peaks of M_p)."""
     return -0.5 * jnp.asarray(TILT_ROTATION, dtype=jnp.result_type(alpha)) * alpha
 
 
 def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEnergies:
-    """Front (|phi| > pi/2) and back energies of each p on TABLE_THETA_I: M_p integrates to 1 over
-    theta_r, so E_p = 1/2 int A_p(h) m_p(h) dh with m_p Np's mass in the half (closed form; the
-    residual's is 1/2). Lobes left out count as absorbed, so front + back + absorbed = 1."""
+    """Front (|phi| > pi/2) and back energies of each p on TABLE_THETA_I, in the function's own
+    normalisation (module docstring): for a path at inclination theta, int S cos(theta_i) domega_i
+    over the half. M_p integrates to 1 over theta_i, so E_p = 1/2 int A_p(h, theta) m_p(h) dh with
+    m_p Np's mass in the half (closed form; the residual's is 1/2). Lobes left out count as
+    absorbed, so front + back + absorbed = 1."""
     crossing = fibre_crossing(params, ds.TABLE_THETA_I)
     s = logistic_scale(params.azimuthal_roughness)
     back_mass = azimuthal_back_mass(crossing.exit_azimuth, s)  # (T, H, 3 lobes)
