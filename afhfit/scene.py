@@ -40,6 +40,7 @@ class Light:
     reference: Path | None = None
     split: str = "train"
     colorspace: str | None = None  # None: by file type (float formats linear, 8/16-bit sRGB)
+    matte: Path | None = None  # white = hair; overrides [photo].matte for this light
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,31 @@ class RenderSettings:
     cache: bool = True  # keep the per-scene precomputation on disk
 
 
+OUTSIDE_MATTE = "outside-matte"
+
+
+@dataclass(frozen=True)
+class PhotoSettings:
+    """``[photo]``: how the references were photographed (CONTRACT.md, "Photographs").
+
+    A reference pixel is ``exposure * white_balance * hair + (1 - coverage) * background``,
+    clipped and encoded as the file is: the gains and the backdrop are the camera's and the
+    set's, given (a grey card tells them; hair pixels cannot tell a yellower hair from a
+    yellower white balance), never fitted.
+    """
+
+    matte: Path | None = None  # white = hair, shared by the lights without their own
+    background: str | tuple[float, float, float] | None = None  # None: OUTSIDE_MATTE, black over alpha
+    exposure: float = 1.0
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    saturation: float = 0.98  # encoded values at or above it, in any channel: clipped, not compared
+
+    @property
+    def gain(self) -> np.ndarray:
+        """exposure * white_balance, (3,)."""
+        return self.exposure * np.asarray(self.white_balance, np.float64)
+
+
 @dataclass(frozen=True)
 class Scene:
     path: Path | None
@@ -77,6 +103,7 @@ class Scene:
     render: RenderSettings = field(default_factory=RenderSettings)
     shader: str = "afc"
     fit: dict[str, Any] = field(default_factory=dict)  # read by afhfit.fit.settings
+    photo: PhotoSettings | None = None  # None: references compared as they are
 
     @property
     def base_dir(self) -> Path:
@@ -139,7 +166,7 @@ def _check_type(value, f: dataclasses.Field, where: str):
 
 
 _NAME = re.compile(r"^[A-Za-z0-9_-]+$")
-_TOP_KEYS = {"name", "camera", "groom", "light", "render", "shader", "fit"}
+_TOP_KEYS = {"name", "camera", "groom", "light", "render", "shader", "fit", "photo"}
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -185,7 +212,40 @@ def scene_from_dict(data: dict, path: Path | None = None) -> Scene:
     name = data.get("name", path.stem if path is not None else "scene")
     if not isinstance(name, str):
         raise InputError(f"{where}: name must be a string")
-    return Scene(path, name, camera, groom, lights, render, shader, fit)
+    photo = _photo(data["photo"], base, f"{where}: [photo]") if "photo" in data else None
+    return Scene(path, name, camera, groom, lights, render, shader, fit, photo)
+
+
+def _photo(table, base: Path, where: str) -> PhotoSettings:
+    if not isinstance(table, dict):
+        raise InputError(f"{where}: expected a table, got {table!r}")
+    converted = {}
+    if "matte" in table:
+        converted["matte"] = _image_path(table["matte"], base, f"{where}.matte")
+    if "background" in table:
+        value = table["background"]
+        converted["background"] = value if value == OUTSIDE_MATTE else tuple(
+            _vector(value, f"{where}.background (linear RGB or '{OUTSIDE_MATTE}')"))
+        if value != OUTSIDE_MATTE and min(converted["background"]) < 0:
+            raise InputError(f"{where}.background: must not be negative, got {value!r}")
+    photo = read_table(PhotoSettings, table, where, **converted)
+    if not photo.exposure > 0:
+        raise InputError(f"{where}.exposure: must be positive, got {photo.exposure!r}")
+    if not min(photo.white_balance) > 0:
+        raise InputError(f"{where}.white_balance: every gain must be positive, got {list(photo.white_balance)}")
+    if not 0 < photo.saturation <= 1:
+        raise InputError(f"{where}.saturation: must be in (0, 1] (of full scale), got {photo.saturation!r}")
+    return photo
+
+
+def _image_path(value, base: Path, where: str) -> Path:
+    """A path relative to the scene file, to an image that must exist."""
+    if not isinstance(value, str) or not value:
+        raise InputError(f"{where}: expected a path, got {value!r}")
+    path = base / value
+    if not path.is_file():
+        raise InputError(f"{where}: no such image file {str(path)!r}")
+    return path
 
 
 def _camera(table, where: str) -> Camera:
@@ -219,7 +279,7 @@ def _camera(table, where: str) -> Camera:
 def _light(table, base: Path, where: str) -> Light:
     if not isinstance(table, dict):
         raise InputError(f"{where}: expected a table")
-    known = {"name", "direction", "irradiance", "reference", "split", "colorspace"}
+    known = {"name", "direction", "irradiance", "reference", "split", "colorspace", "matte"}
     for key in table:
         if key not in known:
             raise InputError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(known))})")
@@ -245,4 +305,5 @@ def _light(table, base: Path, where: str) -> Light:
     colorspace = table.get("colorspace")
     if colorspace not in (None, "linear", "srgb"):
         raise InputError(f"{where}.colorspace: expected 'linear' or 'srgb', got {colorspace!r}")
-    return Light(name, direction / norm, irradiance, reference, split, colorspace)
+    matte = _image_path(table["matte"], base, f"{where}.matte") if "matte" in table else None
+    return Light(name, direction / norm, irradiance, reference, split, colorspace, matte)

@@ -4,8 +4,10 @@
     python reference_images/make_references.py render configs/userstudy.toml --hair blond \\
         --spp 1024 --max-depth 32 --seed 0 --out reference_images/userstudy --noise-light front
 
-    # the same images as 8-bit sRGB PNGs (alpha kept), to stand in for photographs
-    python reference_images/make_references.py photo reference_images/brown --out reference_images/photo
+    # the same images as photographs: over a backdrop, camera gains, sensor noise, clipped at
+    # full scale, 8-bit sRGB JPEG without alpha, and a matte (configs/photo.toml fits them)
+    python reference_images/make_references.py photo reference_images/brown --out reference_images/photo \
+        --exposure 0.9 --white-balance 1.1 1.0 0.85 --background 0.12 0.14 0.17 --noise 0.004 --quality 90 --seed 0
 
 The hair BSDF's parameters live here, not in the scene file (its keys are the afhfit ones).
 """
@@ -52,9 +54,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     render.add_argument("--variant", help="Mitsuba variant (default: llvm_ad_rgb if it runs, else scalar_rgb)")
     render.add_argument("--noise-light", help="render this light a second time (seed + 1) to measure the noise")
 
-    photo = commands.add_parser("photo", help="convert a folder of reference EXRs to 8-bit sRGB PNGs")
+    photo = commands.add_parser("photo", help="turn a folder of reference EXRs into photograph-like JPEGs and a matte")
     photo.add_argument("source", type=Path, help="folder holding <light>.exr")
     photo.add_argument("--out", type=Path, required=True)
+    photo.add_argument("--exposure", type=float, default=1.0, help="camera gain")
+    photo.add_argument("--white-balance", type=float, nargs=3, default=[1.0, 1.0, 1.0], help="per-channel camera gains")
+    photo.add_argument("--background", type=float, nargs=3, default=[0.0, 0.0, 0.0],
+                       help="the backdrop's linear RGB as the camera records it")
+    photo.add_argument("--noise", type=float, default=0.0, help="sensor noise: standard deviation, linear, per channel")
+    photo.add_argument("--quality", type=int, default=90, help="JPEG quality (1-100)")
+    photo.add_argument("--seed", type=int, default=0, help="for the sensor noise")
     return parser.parse_args(argv)
 
 
@@ -97,24 +106,6 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """The sRGB transfer function (IEC 61966-2-1), on values clipped to [0, 1]."""
     x = np.clip(linear, 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
-def write_srgb_png(path: Path, rgba: np.ndarray) -> None:
-    """8-bit sRGB PNG with straight (unassociated) alpha, as PNG defines it.
-
-    The render's RGB is premultiplied by coverage (hair over black); it is divided by alpha
-    before encoding so that a PNG reader's own alpha handling gives the rendered pixel back.
-    """
-    alpha = rgba[..., 3:4]
-    straight = np.where(alpha > 0, rgba[..., :3] / np.maximum(alpha, 1e-8), 0.0)
-    encoded = np.concatenate([srgb_encode(straight), np.clip(alpha, 0.0, 1.0)], axis=-1)
-    height, width, _ = rgba.shape
-    spec = oiio.ImageSpec(width, height, 4, "uint8")
-    spec.channelnames = ("R", "G", "B", "A")
-    spec.alpha_channel = 3
-    spec.attribute("oiio:ColorSpace", "sRGB")
-    spec.attribute("oiio:UnassociatedAlpha", 1)  # the values above are already straight: write as is
-    write_image(path, np.round(encoded * 255.0).astype(np.uint8), spec)
 
 
 def hair_statistics(rgba: np.ndarray) -> dict:
@@ -248,18 +239,71 @@ def merge_settings(path: Path, settings: dict) -> None:
     os.replace(partial, path)
 
 
+def photographed(rgba: np.ndarray, gain: np.ndarray, background: np.ndarray, noise: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """What a camera records of the rendered hair (RGB premultiplied by coverage A): its
+    gains times the hair, over the backdrop, plus sensor noise, clipped at full scale:
+
+        clip(gain * rgb + (1 - A) * background + noise, 0, 1)   (CONTRACT.md, "Photographs")
+    """
+    linear = gain * rgba[..., :3] + (1.0 - rgba[..., 3:4]) * background
+    return np.clip(linear + rng.normal(0.0, noise, linear.shape), 0.0, 1.0)
+
+
+def write_srgb_jpeg(path: Path, linear: np.ndarray, quality: int) -> None:
+    """8-bit sRGB JPEG, no alpha."""
+    height, width, _ = linear.shape
+    spec = oiio.ImageSpec(width, height, 3, "uint8")
+    spec.channelnames = ("R", "G", "B")
+    spec.attribute("oiio:ColorSpace", "sRGB")
+    spec.attribute("Compression", f"jpeg:{quality}")
+    write_image(path, np.round(srgb_encode(linear) * 255.0).astype(np.uint8), spec)
+
+
+def write_matte_png(path: Path, coverage: np.ndarray) -> None:
+    """8-bit grey PNG, white = hair: coverage as stored values (data, no transfer function)."""
+    height, width = coverage.shape
+    spec = oiio.ImageSpec(width, height, 1, "uint8")
+    spec.channelnames = ("Y",)
+    write_image(path, np.round(np.clip(coverage, 0.0, 1.0) * 255.0).astype(np.uint8)[..., None], spec)
+
+
 def photo_command(args: argparse.Namespace) -> dict:
+    """One JPEG per EXR of ``args.source`` (photographed), and matte.png: the mean coverage of the
+    renders (the groom and the camera are the same under every light)."""
     sources = sorted(args.source.glob("*.exr"))
     if not sources:
         raise InputError(f"{args.source}: no .exr files")
+    if not args.exposure > 0 or min(args.white_balance) <= 0:
+        raise InputError(f"--exposure and --white-balance must be positive, got {args.exposure}, {args.white_balance}")
+    gain = args.exposure * np.asarray(args.white_balance)
+    background = np.asarray(args.background)
+    rng = np.random.default_rng(args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
+    coverages, lights = [], {}
     for source in sources:
-        write_srgb_png(args.out / f"{source.stem}.png", read_rgba(source))
-        print(f"{source.stem}.png", flush=True)
+        rgba = read_rgba(source)
+        photo = photographed(rgba, gain, background, args.noise, rng)
+        write_srgb_jpeg(args.out / f"{source.stem}.jpg", photo, args.quality)
+        coverages.append(rgba[..., 3])
+        hair = rgba[..., 3] > 0.5
+        lights[source.stem] = {"clipped_hair_fraction": round(float(np.mean(photo[hair].max(axis=-1) >= 1.0)), 5)}
+        print(f"{source.stem}.jpg: {lights[source.stem]}", flush=True)
+    write_matte_png(args.out / "matte.png", np.mean(coverages, axis=0))
     settings = {
         "converted_from": os.path.relpath(args.source.resolve(), args.out.resolve()),
-        "file_format": "PNG 8-bit RGBA; sRGB transfer function; straight (unassociated) alpha = coverage",
-        "images": [f"{s.stem}.png" for s in sources],
+        "model": "clip(exposure * white_balance * rgb + (1 - A) * background + N(0, noise), 0, 1), sRGB, 8-bit JPEG",
+        "exposure": args.exposure,
+        "white_balance": list(args.white_balance),
+        "background": list(args.background),
+        "noise": args.noise,
+        "jpeg_quality": args.quality,
+        "seed": args.seed,
+        "matte": "matte.png: 8-bit grey, mean alpha of the sources, stored linearly (white = hair)",
+        "file_format": "JPEG 8-bit RGB, sRGB transfer function, no alpha",
+        "images": [f"{s.stem}.jpg" for s in sources],
+        "lights": lights,
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
     }
     (args.out / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     return settings

@@ -30,11 +30,11 @@ from ..errors import InputError
 from ..io.presets import Preset, default_preset, load_preset, save_preset
 from ..scene import Scene, load_scene
 from ..shading import shader_kind
-from .data import FitData, load_fit_data
+from .data import FitData, load_fit_data, photo_summary
 from .identifiability import describe, problem_identifiability
 from .params import free_controls
 from .problem import Problem, make_problem, render_images
-from .report import REPORT_FORMAT, REPORT_VERSION, format_fit_summary, score_split, summary, write_json
+from .report import REPORT_FORMAT, REPORT_VERSION, format_fit_summary, split_scores, summary, write_json
 from .settings import FitSettings, fit_settings, solver_names
 from .solve import Run, best_run, enable_compilation_cache, run_solver
 
@@ -110,14 +110,15 @@ def fit_data(data: FitData, shader: str, start, settings: FitSettings, solvers, 
 
 
 def render_and_score(problem: Problem, y) -> tuple[dict[str, np.ndarray], list[dict]]:
-    """RGBA renders of every light and the scores of those with references."""
+    """RGBA renders of every light (the hair over black: the material, no camera) and the scores
+    of those with references, the renders photographed as they were (data.photographed)."""
     data, renders, lights = problem.fit_data, {}, []
     for split_name, split in (("train", data.train), ("heldout", data.heldout)):
         if split is None:
             continue
         images = problem.render(y, split)
         renders.update(rgba(split.light_names, images, split.prepared.alpha))
-        lights += score_split(split_name, split.light_names, images, split.references, split.mask)
+        lights += split_scores(split_name, split, images)
     if data.unscored is not None:
         images = np.asarray(render_images(problem.shader, problem.params(y), data.unscored))
         renders.update(rgba(data.unscored.light_names, images, data.unscored.alpha))
@@ -144,6 +145,7 @@ def fit_report(problem: Problem, runs: list[Run], best: Run, lights: list[dict],
         "seconds": seconds,
         "lights": lights,
         "summary": summary(lights),
+        "photo": photo_summary(problem.fit_data.photo),
         "controls": {
             "free": sorted(par.free, key=list(par.slots).index),
             "frozen": list(settings.freeze),
@@ -176,14 +178,17 @@ def fit_report(problem: Problem, runs: list[Run], best: Run, lights: list[dict],
 
 
 def comparison_rows(result: FitResult) -> list[dict]:
-    """What figures.comparison_figure draws: every scored light."""
+    """What figures.comparison_figure draws: every scored light, the fit photographed as its
+    reference was (data.photographed), with the camera's clipped pixels."""
     data, rows = result.problem.fit_data, []
     for split_name, split in (("train", data.train), ("heldout", data.heldout)):
         if split is None:
             continue
+        shown = split.photographed(np.stack([result.renders[name][..., :3] for name in split.light_names]))
         for k, name in enumerate(split.light_names):
-            rows.append({"name": name, "split": split_name, "reference": split.references[k],
-                         "render": result.renders[name][..., :3], "mask": split.mask[k]})
+            rows.append({"name": name, "split": split_name, "reference": split.references[k], "render": shown[k],
+                         "mask": split.mask[k], "clipped": None if split.clipped is None else split.clipped[k],
+                         "exposure": None if data.photo is None else 1.0})
     return rows
 
 

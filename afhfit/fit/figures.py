@@ -3,6 +3,8 @@
 - :func:`comparison_figure`: for every light, reference | fit | difference, train and heldout
   labelled; images in the display space of report.py (the reference's exposure, sRGB), the
   difference as render minus reference in luminance, relative to the reference's display white.
+  For photographs: photo | fit as photographed | difference, in the file's own terms, clipped
+  pixels marked.
 - :func:`convergence_figure`: loss, heldout relative RMSE and heldout appearance error against
   solver seconds, one line per solver.
 - :func:`study_figure`: per-light relative RMSE (4x4) of each shader, train and heldout apart, with
@@ -30,23 +32,36 @@ def save_figure(figure: Figure, path: str | Path) -> None:
         figure.savefig(temporary, dpi=110)
 
 
+CLIPPED_COLOUR = (1.0, 0.0, 1.0, 1.0)  # magenta: pixels the camera clipped, not compared
+
+
 def comparison_figure(rows: list[dict]) -> Figure:
-    """``rows``: {"name", "split", "reference" (H, W, 3), "render" (H, W, 3), "mask" (H, W)} per light."""
+    """``rows``: {"name", "split", "reference" (H, W, 3), "render" (H, W, 3), "mask" (H, W)} per
+    light, and optionally "clipped" (H, W) and "exposure": a photograph's rows carry exposure 1
+    and show the photo and the fit in the file's own terms (the fit photographed as the
+    reference was, clipped at full scale by the encoding), the clipped pixels in magenta."""
     figure = Figure(figsize=(3 * PANEL_INCHES, PANEL_INCHES * len(rows) + 0.3), layout="constrained")
     axes = figure.subplots(len(rows), 3, squeeze=False)
     for k, row in enumerate(rows):
-        exposure = display_exposure(row["reference"], row["mask"])
+        photo = row.get("exposure") is not None
+        exposure = row["exposure"] if photo else display_exposure(row["reference"], row["mask"])
         difference = (np.asarray(row["render"]) - np.asarray(row["reference"])) @ REC709_LUMINANCE * exposure
         panels = (
-            (display(row["reference"], exposure), f"{row['name']} ({row['split']}): reference", {}),
-            (display(row["render"], exposure), "fit", {}),
-            (difference, "fit - reference", {"cmap": "coolwarm", "vmin": -0.25, "vmax": 0.25}),
+            (display(row["reference"], exposure), f"{row['name']} ({row['split']}): {'photo' if photo else 'reference'}", {}),
+            (display(row["render"], exposure), "fit" + (" (as photographed)" if photo else ""), {}),
+            (difference, "fit - " + ("photo" if photo else "reference"), {"cmap": "coolwarm", "vmin": -0.25, "vmax": 0.25}),
         )
-        for axis, (image, title, style) in zip(axes[k], panels):
+        for column, (axis, (image, title, style)) in enumerate(zip(axes[k], panels)):
             shown = axis.imshow(image, interpolation="nearest", **style)
+            if column != 1 and row.get("clipped") is not None and np.any(row["clipped"]):
+                overlay = np.zeros(row["clipped"].shape + (4,))
+                overlay[row["clipped"]] = CLIPPED_COLOUR
+                axis.imshow(overlay, interpolation="nearest")
             axis.set_title(title, fontsize=8)
             axis.set_axis_off()
         figure.colorbar(shown, ax=axes[k, 2], fraction=0.046, shrink=0.8)
+    if any(row.get("clipped") is not None and np.any(row["clipped"]) for row in rows):
+        figure.suptitle("magenta: clipped in the photo, not compared", fontsize=8)
     return figure
 
 

@@ -90,10 +90,12 @@ class Problem:
         """Means over the split's lights of the relative RMSE (residuals.relative_rmse, "error")
         and of the appearance error (report.appearance_error's 4x4 display RMSE, "appearance"),
         on its mask; None where no light has a score."""
-        images = self.render(y, split)
+        images = split.photographed(self.render(y, split))
         lights = range(len(split.light_names))
         relative = [relative_rmse(images[k], split.references[k], split.mask[k]) for k in lights]
-        appearance = [appearance_error(images[k], split.references[k], split.mask[k])["appearance_rmse"] for k in lights]
+        clipped = [None if split.clipped is None else split.clipped[k] for k in lights]
+        appearance = [appearance_error(images[k], split.references[k], split.mask[k], clipped[k])["appearance_rmse"]
+                      for k in lights]
         return {"error": _mean(relative), "appearance": _mean(appearance)}
 
 
@@ -125,17 +127,26 @@ def unseen_controls(par: Parametrisation, hessian_diagonal: np.ndarray) -> froze
     return frozenset(unseen)
 
 
+def split_residual_data(split: Split, settings: FitSettings, column: BlockColumn | None = None) -> Residuals:
+    """residuals.residual_data of a split's lights: its references, mask, clipped pixels and the
+    camera's map of the render (data.photographed)."""
+    offset = split.photographed(np.zeros(split.references.shape, np.float32))
+    return residual_data(canonical(split.prepared), split.references, split.mask, settings.levels, settings.epsilon,
+                         column, gain=split.gain, offset=offset, clipped=split.clipped)
+
+
 def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Problem:
     """The problem of fitting ``kind`` from the ``start`` params to ``data``'s train lights."""
     train = data.train
     free = free_controls(start, settings.freeze)
     shader = shader_for(kind, start, free)
-    scale = brightness_ratio(np.asarray(render_images(shader, start, train.prepared)), train.references, train.mask)
+    offset = train.photographed(np.zeros(train.references.shape, np.float32))  # (1 - coverage) * background
+    rendered = np.asarray(render_images(shader, start, train.prepared)) * np.asarray(train.gain)
+    scale = brightness_ratio(rendered, train.references - offset, train.mask)  # of the hair's part
     start = scaled_brightness(start, scale)
     block = 2 ** (settings.levels - 1)
     column = BlockColumn.of(sample_blocks(train.mask, block, settings.pixels, settings.seed), block) if settings.pixels else None
-    residuals_data = residual_data(canonical(train.prepared), train.references, train.mask, settings.levels,
-                                   settings.epsilon, column)
+    residuals_data = split_residual_data(train, settings, column)
     stages = tuple(stage_weights(settings.levels))
     all_levels = (residuals_data, jnp.asarray(stages[-1]))
 
@@ -168,5 +179,6 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
 
 def on_blocks(split: Split, column: BlockColumn) -> Split:
     """``split`` restricted to the fit's pixel blocks (residuals.sample_blocks), as a column of them."""
-    return Split(split.light_names, column.scene(canonical(split.prepared)), column.images(split.references),
-                 column.planes(split.mask))
+    return dataclasses.replace(split, prepared=column.scene(canonical(split.prepared)),
+                               references=column.images(split.references), mask=column.planes(split.mask),
+                               clipped=None if split.clipped is None else column.planes(split.clipped))

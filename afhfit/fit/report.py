@@ -34,7 +34,7 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from ..errors import InputError
 from ..io.atomic import write_text_atomic
 from ..io.images import REC709_LUMINANCE, linear_to_srgb
-from .residuals import box_downsample, coarse_mask, hair_mask, reference_coverage, relative_rmse
+from .residuals import box_downsample, coarse_mask, hair_mask, relative_rmse
 
 REPORT_FORMAT = "afhfit-fit-report"
 EVAL_FORMAT = "afhfit-eval-report"
@@ -140,6 +140,14 @@ def score_split(split_name: str, names, renders: np.ndarray, references: np.ndar
     ]
 
 
+def split_scores(split_name: str, split, images: np.ndarray) -> list[dict]:
+    """The scores of a data.Split's renders (L, H, W, 3, the hair over black), photographed as its
+    references were (data.photographed), with where each mask came from and what was clipped."""
+    scores = score_split(split_name, split.light_names, split.photographed(images), split.references, split.mask,
+                         split.clipped)
+    return [{**row, **facts} for row, facts in zip(scores, split.facts())]
+
+
 def summary(lights: list[dict]) -> dict:
     """Mean of each score per split (None where a split has no scored light)."""
     out = {}
@@ -177,6 +185,18 @@ def format_table(lights: list[dict], summaries: dict) -> str:
     return "\n".join(lines)
 
 
+def mask_notes(lights: list[dict]) -> list[str]:
+    """Lines saying which masks were guessed and how many hair pixels were left out as clipped."""
+    guessed = [row["name"] for row in lights if row.get("mask") == "threshold (guessed)"]
+    clipped = [f"{row['name']} {row['clipped_pixels']}" for row in lights if row.get("clipped_pixels")]
+    notes = []
+    if guessed:
+        notes.append(f"mask guessed (no matte, no alpha: luminance threshold) for: {', '.join(guessed)}")
+    if clipped:
+        notes.append(f"clipped hair pixels, not compared: {', '.join(clipped)}")
+    return notes
+
+
 def format_fit_summary(report: dict) -> str:
     seconds = report["seconds"]
     lines = [
@@ -188,6 +208,7 @@ def format_fit_summary(report: dict) -> str:
             + ("; interrupted, best point so far kept" if report["interrupted"] else "")
         ),
     ]
+    lines += mask_notes(report["lights"])
     if report["controls"]["unseen"]:
         lines.append(f"not seen by the images, kept fixed: {', '.join(report['controls']['unseen'])}")
     return "\n".join(lines)
@@ -208,7 +229,7 @@ def eval_command(args) -> int:
     from ..io.images import write_image
     from ..io.presets import load_preset
     from ..scene import load_scene
-    from .data import read_references
+    from .data import photo_summary, photographed, read_reference_set
     from .settings import fit_settings
 
     scene = load_scene(args.scene)
@@ -224,16 +245,19 @@ def eval_command(args) -> int:
     for split in SPLITS:
         lights = [light for light in scored if light.split == split]
         if lights:
-            rgb, alphas = read_references(scene, lights)
-            coverage = reference_coverage(rgb, alphas, settings.mask_threshold)
-            references.update({light.name: (rgb[k], coverage[k]) for k, light in enumerate(lights)})
+            references.update({light.name: (read_reference_set(scene, lights, settings), k) for k, light in enumerate(lights)})
     images = rendering.render(scene, preset)
     lights = []
     for light in scored:
-        rgb, coverage = references[light.name]
+        refs, k = references[light.name]
         rendered = np.asarray(images[light.name])
-        mask = hair_mask(coverage[None], rendered[..., 3])[0]
-        lights.append({"name": light.name, "split": light.split, **light_scores(rendered[..., :3], rgb, mask)})
+        hair = hair_mask(refs.coverage[k][None], rendered[..., 3])[0]
+        mask = hair & ~refs.clipped[k]
+        shown = photographed(rendered[None, ..., :3], rendered[..., 3], refs.gain, refs.background[k : k + 1])[0]
+        lights.append({"name": light.name, "split": light.split,
+                       **light_scores(shown, refs.rgb[k], mask, refs.clipped[k]),
+                       "mask": refs.mask_sources[k], "clipped_pixels": int((hair & refs.clipped[k]).sum()),
+                       "background": [float(v) for v in refs.background[k]]})
     summaries = summary(lights)
     report = {
         "format": EVAL_FORMAT,
@@ -243,8 +267,9 @@ def eval_command(args) -> int:
         "shader": preset.shader,
         "lights": lights,
         "summary": summaries,
+        "photo": photo_summary(scene.photo),
     }
-    print(format_table(lights, summaries))
+    print("\n".join([format_table(lights, summaries), *mask_notes(lights)]))
     out = getattr(args, "out", None)
     if out is not None:
         out = Path(out)

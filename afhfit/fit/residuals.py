@@ -17,10 +17,15 @@ On the user-study references the two gave the same heldout error. eps (``[fit] e
 m, 0.01) keeps the slope finite at black pixels, where a path-traced or photographed reference is
 mostly noise.
 
-Mask. Only pixels that are hair in both images count: the reference's alpha >= 0.5 (or, for a
-reference without alpha, luminance above ``[fit] mask_threshold`` times its 99th percentile, in
-any train light) and the rendered coverage >= 0.5. A pixel where only one image has hair says
-something about the groom, not about the shading.
+Mask. Only pixels that are hair in both images count: the reference's matte or alpha >= 0.5
+(or, for a reference with neither, luminance above ``[fit] mask_threshold`` times its 99th
+percentile, in any train light) and the rendered coverage >= 0.5. A pixel where only one image
+has hair says something about the groom, not about the shading. A photograph's clipped pixels
+are left out, and so is every coarse block holding one.
+
+Photographs. The render is compared as the camera records it, gain * render + (1 - coverage) *
+background (data.photographed): an affine map with fixed coefficients (the coverage does not
+depend on the shading controls), applied to each compared entry before the encoding.
 
 Pixels. The fit compares a fixed random set of whole blocks (2^(levels-1) pixels square, mostly
 hair), about ``[fit] pixels`` pixels per light, and renders only the fragments inside them, on a
@@ -122,12 +127,15 @@ def encode_slope(x, space: Space):
 
 
 class Level(eqx.Module):
-    """One pyramid level: which entries of the downsampled (L, h, w, 3) render are compared, and
-    the log reference there."""
+    """One pyramid level: which entries of the downsampled (L, h, w, 3) render are compared, the
+    encoded reference there, and the photograph's affine map of the render there (data.photographed:
+    compared = gain * render + offset; 1 and 0 for references over black)."""
 
     factor: int = eqx.field(static=True)
     index: jnp.ndarray  # int32 (N,), flat indices into the downsampled render
     target: jnp.ndarray  # (N,), the downsampled reference there, encoded
+    gain: jnp.ndarray  # (N,), the camera's gain of each entry's channel
+    offset: jnp.ndarray  # (N,), the downsampled (1 - coverage) * background there
 
 
 class Residuals(eqx.Module):
@@ -210,28 +218,40 @@ class BlockColumn:
                                    alpha=jnp.asarray(alpha), width=b, height=self.blocks.size * b)
 
 
-def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: Space) -> Level:
-    """Level ``factor``: coarse pixels whose blocks are mostly (>= half) masked."""
+def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: Space,
+                  gain: np.ndarray | None = None, offset: np.ndarray | None = None,
+                  clipped: np.ndarray | None = None) -> Level:
+    """Level ``factor``: coarse pixels whose blocks are mostly (>= half) masked and hold no clipped
+    pixel (coarse_mask); ``gain`` (3,) and ``offset`` (L, H, W, 3) map the render as the camera
+    records it (default 1 and 0)."""
+    gain = np.ones(3, np.float32) if gain is None else gain
+    offset = np.zeros(references.shape, np.float32) if offset is None else offset
     coarse = box_downsample(references, factor)
-    coarse_mask = box_downsample(mask[..., None].astype(np.float32), factor)[..., 0] >= 0.5
-    channels_mask = np.broadcast_to(coarse_mask[..., None], coarse.shape)
+    channels_mask = np.broadcast_to(coarse_mask(mask, factor, clipped)[..., None], coarse.shape)
     index = np.flatnonzero(channels_mask).astype(np.int32)
     target = encode(jnp.asarray(coarse.reshape(-1)[index]), space)
-    return Level(factor, jnp.asarray(index), target)
+    entry_gain = np.asarray(gain, np.float32)[index % 3]
+    entry_offset = box_downsample(np.asarray(offset, np.float32), factor).reshape(-1)[index]
+    return Level(factor, jnp.asarray(index), target, jnp.asarray(entry_gain), jnp.asarray(entry_offset))
 
 
 def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: int, epsilon: float,
-                  column: BlockColumn | None = None) -> Residuals:
+                  column: BlockColumn | None = None, *, gain: np.ndarray | None = None,
+                  offset: np.ndarray | None = None, clipped: np.ndarray | None = None) -> Residuals:
     """Everything the residuals need, computed once per scene: levels 1, 2, 4, ... 2^(levels-1),
     coarsest first. ``references`` (L, H, W, 3) and ``mask`` (L, H, W) are the train lights';
     ``column`` (sample_blocks' blocks) restricts the compared pixels, and the rendered
-    fragments, to a set of blocks, rendered as a column of them."""
+    fragments, to a set of blocks, rendered as a column of them. A photograph's ``gain`` (3,),
+    ``offset`` (L, H, W, 3) and ``clipped`` pixels (L, H, W): data.photographed (default: hair
+    over black, nothing clipped)."""
     space = residual_space(references, mask, epsilon)
     if column is not None:
         prepared = column.scene(prepared)
         references, mask = column.images(references), column.planes(mask)
+        offset = None if offset is None else column.images(offset)
+        clipped = None if clipped is None else column.planes(clipped)
     factors = [2**k for k in reversed(range(levels))]
-    built = tuple(pyramid_level(references, mask, f, space) for f in factors)
+    built = tuple(pyramid_level(references, mask, f, space, gain, offset, clipped) for f in factors)
     return Residuals(prepared, fragment_chunks(prepared), built, space)
 
 
@@ -249,26 +269,26 @@ def level_scale(data: Residuals, k: int) -> float:
 
 
 def pyramid_residuals(images, data: Residuals, weights):
-    """All levels' residuals in one vector: level k's encode(render) - encode(reference), times
-    level_scale and weights[k] (0 leaves it out)."""
+    """All levels' residuals in one vector: level k's encode(gain render + offset) -
+    encode(reference), times level_scale and weights[k] (0 leaves it out)."""
     parts = []
     for k, level in enumerate(data.levels):
-        values = level_values(images, level)[:, 0]
+        values = level.gain * level_values(images, level)[:, 0] + level.offset
         parts.append((weights[k] * level_scale(data, k)) * (encode(values, data.space) - level.target))
     return jnp.concatenate(parts)
 
 
 def pyramid_jacobian(images, image_jacobian, data: Residuals, weights):
-    """d(pyramid_residuals)/dy from the image Jacobian (L, H*W, 3, n): box-downsampling and the
-    gather are linear, then the chain rule through encode."""
+    """d(pyramid_residuals)/dy from the image Jacobian (L, H*W, 3, n): box-downsampling, the
+    gather and the camera's map are linear, then the chain rule through encode."""
     lights, height, width = images.shape[:3]
     n = image_jacobian.shape[-1]
     as_image = image_jacobian.reshape(lights, height, width, 3 * n)
     parts = []
     for k, level in enumerate(data.levels):
-        values = level_values(images, level)[:, 0]
+        values = level.gain * level_values(images, level)[:, 0] + level.offset
         rows = level_values(as_image, level)  # (N, n)
-        scale = (weights[k] * level_scale(data, k)) * encode_slope(values, data.space)
+        scale = (weights[k] * level_scale(data, k)) * level.gain * encode_slope(values, data.space)
         parts.append(rows * scale[:, None])
     return jnp.concatenate(parts)
 

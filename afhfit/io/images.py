@@ -50,6 +50,30 @@ def read_reference(path: str | Path, light, width: int, height: int) -> tuple[np
     return rgb, alpha
 
 
+def clipped_pixels(path: str | Path, saturation: float) -> np.ndarray:
+    """(H, W) bool: pixels of the image file at ``path`` with a colour channel, as stored (the
+    encoded value, full scale 1), at or above ``saturation``. A camera clips there: such a value
+    says "at least this bright", not "this bright"."""
+    pixels, spec = _read_pixels(Path(path))
+    colour_channels, _ = _channel_layout(spec, Path(path))
+    return np.any(pixels[..., colour_channels] >= saturation, axis=-1)
+
+
+def read_matte(path: str | Path, width: int, height: int, where: str) -> np.ndarray:
+    """A matte image (white = hair) as coverage (H, W) in [0, 1]: its values as stored (a matte
+    is data, not colour: no sRGB decoding), the mean of its colour channels. It must be the
+    camera's size and hold some hair (a pixel >= 0.5); ``where`` names the key for errors."""
+    rgb, _ = read_image(path, "linear")
+    image_height, image_width = rgb.shape[:2]
+    if (image_width, image_height) != (width, height):
+        raise InputError(f"{where}: matte {path} is {image_width}x{image_height} pixels, "
+                         f"but the camera is {width}x{height} (width x height)")
+    coverage = np.clip(rgb.mean(axis=-1), 0.0, 1.0)
+    if not np.any(coverage >= 0.5):
+        raise InputError(f"{where}: matte {path} is empty (no pixel is white, >= 0.5, where hair should be)")
+    return coverage.astype(np.float32)
+
+
 def read_image(path: str | Path, colorspace: str | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Any image OpenImageIO reads, as (linear premultiplied RGB (H, W, 3) float32, alpha or None).
 

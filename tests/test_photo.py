@@ -1,0 +1,205 @@
+"""Photographs as references (CONTRACT.md, "Photographs"): the [photo] table, mattes, the
+backdrop, camera gains and clipped highlights, in the residuals, the scores and on bad input."""
+
+import dataclasses
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+import afhfit.render as rendering
+from afhfit.cli import main
+from afhfit.errors import InputError
+from afhfit.fit import data as fit_data_module
+from afhfit.fit.data import backdrop_colour, read_reference_set
+from afhfit.fit.problem import render_images, split_residual_data
+from afhfit.fit.report import split_scores
+from afhfit.fit.params import parametrisation
+from afhfit.fit.residuals import pyramid_residuals, residual_functions
+from afhfit.fit.settings import FitSettings
+from afhfit.io.images import clipped_pixels, read_image, srgb_to_linear
+from afhfit.scene import load_scene
+from afhfit.shading import afc, shader_for
+
+from helpers import synthetic_prepared
+from test_fit_recovery import TRUTH
+
+SIZE = 16
+
+
+# ---------------------------------------------------------------- the model in the residuals
+
+
+def photo_split(params, gain, background, seed=0, size=24, lights=2, saturation=0.98, compare_clipped=False):
+    """A split whose references are photographed renders: clip(gain * hair + (1 - alpha) *
+    background, 0, 1), every hair pixel partly covered (the synthetic scene's coverage is
+    0.5-1), the clipped pixels those at or above ``saturation``."""
+    prepared = synthetic_prepared(size=size, lights=lights, seed=seed)
+    hair = np.asarray(rendering.render_linear(shader_for("afc", params), params, prepared))
+    alpha = np.asarray(prepared.alpha)
+    background = np.broadcast_to(np.asarray(background, np.float32), (lights, 3))
+    photos = np.clip(hair * np.asarray(gain) + (1 - alpha)[None, ..., None] * background[:, None, None, :], 0.0, 1.0)
+    clipped = np.any(photos >= saturation, axis=-1)
+    coverage = np.repeat(alpha[None], lights, 0)
+    return fit_data_module.split_from_arrays(
+        prepared.light_names, prepared, photos, coverage, None if compare_clipped else clipped,
+        gain=np.asarray(gain, np.float32), background=background)
+
+
+def residuals_at_truth(split):
+    """The fit's residuals (both levels, every pixel) and the report's scores at the true controls."""
+    truth = afc.params_from_values(TRUTH, "truth")
+    images = render_images(shader_for("afc", truth), truth, split.prepared)
+    data = split_residual_data(split, FitSettings(levels=2, pixels=0))
+    residual = np.asarray(pyramid_residuals(images, data, jnp.ones(2)))
+    return residual, split_scores("train", split, np.asarray(images))
+
+
+def test_clipped_highlights_are_not_compared():
+    gain = [4.0, 3.0, 2.5]  # bright enough that the highlights clip
+    split = photo_split(afc.params_from_values(TRUTH, "truth"), gain, [0.05, 0.05, 0.05])
+    assert 0.02 < split.clipped[split.mask | split.clipped].mean() < 0.5, "the test needs some clipped hair"
+    residual, lights = residuals_at_truth(split)
+    assert np.max(np.abs(residual)) < 1e-4  # the true controls fit exactly where the camera did not clip
+    for light in lights:
+        assert light["relative_rmse"] < 1e-5 and light["clipped_pixels"] > 0
+    # the same photographs with the clipped pixels compared: "at least this bright" read as "this bright"
+    compared, _ = residuals_at_truth(photo_split(afc.params_from_values(TRUTH, "truth"), gain, [0.05, 0.05, 0.05],
+                                                 compare_clipped=True))
+    assert np.max(np.abs(compared)) > 0.1
+
+
+def test_the_backdrop_is_composited_at_the_hair_s_edges():
+    background = [0.3, 0.25, 0.2]
+    split = photo_split(afc.params_from_values(TRUTH, "truth"), [0.5, 0.45, 0.6], background, saturation=2.0)  # nothing clips
+    residual, lights = residuals_at_truth(split)
+    assert np.max(np.abs(residual)) < 1e-4
+    assert all(light["relative_rmse"] < 1e-5 and light["appearance_rmse"] < 1e-5 for light in lights)
+    # the backdrop ignored: partly covered pixels then differ by (1 - alpha) * background
+    ignored, _ = residuals_at_truth(dataclasses.replace(split, background=None))
+    assert np.max(np.abs(ignored)) > 0.1
+
+
+def test_the_jacobian_carries_the_camera_gain():
+    """The written-out Jacobian (residuals.pyramid_jacobian) of a photographed split against
+    forward-mode autodiff of the same residuals, along a random direction."""
+    truth = afc.params_from_values(TRUTH, "truth")
+    split = photo_split(truth, [0.5, 0.45, 0.6], [0.3, 0.25, 0.2], size=16, saturation=2.0)
+    free = frozenset({"r_shift", "tt_intensity", "back_intensity", "trt_color"})
+    start = afc.params_from_values({}, "start")
+    shader = shader_for("afc", start, free)
+    par = parametrisation(start, free, shader)
+    functions = residual_functions(shader, par)
+    args = (split_residual_data(split, FitSettings(levels=2, pixels=0)), jnp.ones(2))
+    y = jnp.asarray(par.coordinates(start))
+    tangent = jnp.asarray(np.random.default_rng(0).normal(size=y.shape), jnp.float32)
+    _, written = functions.with_jacobian(y, args)
+    _, autodiff = jax.jvp(lambda z: functions.plain(z, args), (y,), (tangent,))
+    np.testing.assert_allclose(np.asarray(written @ tangent), np.asarray(autodiff), rtol=2e-3,
+                               atol=2e-4 * float(jnp.abs(autodiff).max()))
+
+
+# ---------------------------------------------------------------- reading photographs
+
+
+def write_uint8(path, pixels, quality=None):
+    height, width, channels = pixels.shape
+    spec = oiio.ImageSpec(width, height, channels, "uint8")
+    spec.channelnames = ("R", "G", "B")[:channels] if channels == 3 else ("Y",)
+    if quality is not None:
+        spec.attribute("Compression", f"jpeg:{quality}")
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec) and out.write_image(np.ascontiguousarray(pixels))
+    out.close()
+
+
+def test_a_jpeg_is_read_as_srgb_and_its_clipped_pixels_found(tmp_path):
+    pixels = np.full((8, 8, 3), 128, np.uint8)
+    pixels[2:4, 2:4] = 255  # a 2x2 highlight at full scale (JPEG subsamples the colour 2x2)
+    write_uint8(tmp_path / "a.jpg", pixels, quality=100)
+    rgb, alpha = read_image(tmp_path / "a.jpg")
+    assert alpha is None
+    np.testing.assert_allclose(rgb[6, 6], srgb_to_linear(128 / 255), atol=0.01)
+    clipped = clipped_pixels(tmp_path / "a.jpg", 0.98)
+    assert clipped[2:4, 2:4].all() and clipped.sum() <= 8  # JPEG may spread it a little, not far
+
+
+def test_the_backdrop_estimate_ignores_specks_and_the_hair():
+    rng = np.random.default_rng(0)
+    image = np.broadcast_to(np.array([0.2, 0.3, 0.4]), (40, 40, 3)) + rng.normal(0, 0.01, (40, 40, 3))
+    coverage = np.zeros((40, 40))
+    coverage[10:30, 10:30] = 1.0
+    image = np.where(coverage[..., None] > 0, 0.9, image)
+    image[2, 2] = image[37, 5] = 1.0  # specks: stray hairs outside the matte
+    np.testing.assert_allclose(backdrop_colour(image, coverage, np.zeros((40, 40), bool)), [0.2, 0.3, 0.4], atol=0.003)
+
+
+# ---------------------------------------------------------------- scene files
+
+
+def write_photo_scene(folder, photo_lines, size=SIZE, matte_size=SIZE, matte_value=255):
+    """A scene of two JPEG references over a grey backdrop, a matte and a [photo] table."""
+    photo = np.full((size, size, 3), 90, np.uint8)
+    photo[4:12, 4:12] = (200, 150, 100)
+    photo[5, 5] = 255
+    for name in ("front", "back"):
+        write_uint8(folder / f"{name}.jpg", photo, quality=95)
+    matte = np.zeros((matte_size, matte_size, 1), np.uint8)
+    matte[4:12, 4:12] = matte_value
+    write_uint8(folder / "matte.png", matte)
+    text = ["[camera]", "origin = [0.0, 0.4, 9.0]", "target = [0.0, -0.55, 0.0]", "up = [0.0, 1.0, 0.0]",
+            "fov = 30.0", f"width = {size}", f"height = {size}", "[groom]", 'path = "procedural:wig"', "strands = 200",
+            "[photo]", *photo_lines]
+    for name, split in (("front", "train"), ("back", "heldout")):
+        text += ["[[light]]", f'name = "{name}"', "direction = [0.0, -0.3, -1.0]", f'reference = "{name}.jpg"',
+                 f'split = "{split}"']
+    (folder / "scene.toml").write_text("\n".join(text) + "\n")
+    return folder / "scene.toml"
+
+
+def test_photo_references_read_with_the_matte_backdrop_and_clipping(tmp_path):
+    scene = load_scene(write_photo_scene(tmp_path, ['matte = "matte.png"', "exposure = 0.5",
+                                                    "white_balance = [1.0, 1.1, 0.9]"]))
+    refs = read_reference_set(scene, scene.lights, FitSettings())
+    assert refs.mask_sources == ("matte", "matte")
+    assert refs.coverage[0, 4:12, 4:12].min() == 1.0 and refs.coverage[0].sum() == 64
+    np.testing.assert_allclose(refs.background[0], srgb_to_linear(90 / 255), atol=0.005)
+    np.testing.assert_allclose(refs.gain, [0.5, 0.55, 0.45], rtol=1e-6)
+    assert refs.clipped[0, 5, 5] and refs.clipped[0].sum() <= 4
+    given = dataclasses.replace(scene, photo=dataclasses.replace(scene.photo, background=(0.1, 0.2, 0.3)))
+    np.testing.assert_allclose(read_reference_set(given, given.lights, FitSettings()).background, [[0.1, 0.2, 0.3]] * 2)
+
+
+def test_without_matte_or_alpha_the_mask_is_guessed(tmp_path):
+    scene = load_scene(write_photo_scene(tmp_path, ["exposure = 1.0"]))
+    assert read_reference_set(scene, scene.lights, FitSettings()).mask_sources == ("threshold (guessed)",) * 2
+
+
+@pytest.mark.parametrize(
+    "lines, kwargs, message",
+    [
+        (['matte = "matte.png"'], {"matte_size": 8}, r"scene.toml: \[photo\].matte: matte .*matte.png is 8x8 pixels, but the camera is 16x16"),
+        (['matte = "matte.png"'], {"matte_value": 0}, r"scene.toml: \[photo\].matte: matte .*matte.png is empty"),
+        (["exposure = 0"], {}, r"scene.toml: \[photo\].exposure: must be positive, got 0"),
+        (["exposure = -1.5"], {}, r"scene.toml: \[photo\].exposure: must be positive, got -1.5"),
+        (["exposures = 1.0"], {}, r"scene.toml: \[photo\]: unknown key 'exposures'"),
+        (["white_balance = [1.0, 0.0, 1.0]"], {}, r"scene.toml: \[photo\].white_balance: every gain must be positive"),
+        (['matte = "nowhere.png"'], {}, r"scene.toml: \[photo\].matte: no such image file"),
+    ],
+)
+def test_bad_photo_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, lines, kwargs, message):
+    scene = write_photo_scene(tmp_path, lines, **kwargs)
+    out = tmp_path / "out"
+    assert main(["fit", str(scene), "--out", str(out)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1
+    assert re.search(message, error), error
+    assert not out.exists()
+
+
+def test_bad_photo_input_in_python_is_an_input_error(tmp_path):
+    with pytest.raises(InputError, match="saturation"):
+        load_scene(write_photo_scene(tmp_path, ["saturation = 1.5"]))
