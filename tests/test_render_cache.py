@@ -81,10 +81,21 @@ def tampered(path, other):
         np.savez(f, **arrays)
 
 
-WHY = {truncate: "unreadable", foreign: "foreign", garbage: "unreadable", outdated: "outdated", tampered: "checksum"}
+def incomplete(path, other):
+    """A well-formed entry of the right kind and key that lacks an array (a layout changed
+    without a new FORMAT_VERSION)."""
+    kind, key = path.stem.split("-", 1)
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files if not name.startswith("__")}
+    arrays.pop("counts" if kind == "counts" else "weight")
+    Cache(path.parent).save_arrays(kind, key, **arrays, leftover=np.zeros(1))
 
 
-@pytest.mark.parametrize("damage", [truncate, foreign, garbage, outdated, tampered], ids=lambda f: f.__name__)
+WHY = {truncate: "unreadable", foreign: "foreign", garbage: "unreadable", outdated: "outdated", tampered: "checksum",
+       incomplete: "no array"}
+
+
+@pytest.mark.parametrize("damage", list(WHY), ids=lambda f: f.__name__)
 @pytest.mark.parametrize("which", ["fragments", "counts"])
 def test_a_damaged_entry_is_reported_once_recomputed_and_renders_the_same(scene, tmp_path, capsys, damage, which):
     preset = default_preset("afc")

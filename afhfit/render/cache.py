@@ -26,7 +26,7 @@ import numpy as np
 from ..io.atomic import atomic_output
 from .fragments import Fragments
 
-FORMAT_VERSION = 2  # 1: the entries before they checked themselves (no metadata)
+FORMAT_VERSION = 2  # 1: the entries before they checked themselves (no metadata); bump on a change of layout
 FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "alpha")
 RESERVED = ("__format__", "__kind__", "__key__", "__checksum__")
 
@@ -60,12 +60,17 @@ class Cache:
     def path(self, kind: str, key: str) -> Path:
         return self.directory / f"{kind}-{key}.npz"
 
-    def load_arrays(self, kind: str, key: str) -> dict[str, np.ndarray] | None:
+    def load_arrays(self, kind: str, key: str, require: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:
         """The arrays saved under (kind, key), or None if there are none or the entry is damaged
-        (then reported on stderr, in one line, for the caller to recompute and save again)."""
+        (then reported on stderr, in one line, for the caller to recompute and save again). An
+        entry without one of the arrays named in ``require`` counts as damaged."""
         path = self.path(kind, key)
         try:
-            return read_entry(path, kind, key)
+            arrays = read_entry(path, kind, key)
+            missing = [name for name in require if name not in arrays]
+            if missing:
+                raise DamagedEntry(f"no array {', '.join(missing)}")
+            return arrays
         except FileNotFoundError:
             return None
         except DamagedEntry as e:
@@ -94,7 +99,7 @@ class Cache:
             print(f"afhfit: cannot write cache entry {path} ({e.strerror or e}); continuing without it", file=sys.stderr)
 
     def load_fragments(self, key: str) -> Fragments | None:
-        data = self.load_arrays("fragments", key)
+        data = self.load_arrays("fragments", key, require=FRAGMENT_FIELDS + ("stats",))
         if data is None:
             return None
         return Fragments(stats=json.loads(str(data["stats"])), **{name: data[name] for name in FRAGMENT_FIELDS})
@@ -104,7 +109,7 @@ class Cache:
                          **{name: getattr(frags, name) for name in FRAGMENT_FIELDS})
 
     def load_counts(self, key: str) -> np.ndarray | None:
-        data = self.load_arrays("counts", key)
+        data = self.load_arrays("counts", key, require=("counts",))
         return None if data is None else data["counts"]
 
     def save_counts(self, key: str, counts: np.ndarray) -> None:
