@@ -18,7 +18,7 @@ HALF_WIDTH = 5.0 * np.tan(np.radians(15.0))  # camera at distance 5, horizontal 
 
 @pytest.fixture(autouse=True)
 def curve_files_in_tmp(tmp_path, monkeypatch):
-    """Keep the tests' linearcurve files out of the shared cache."""
+    """Keep the tests' curve files out of the shared cache."""
     import afhfit.reference.mitsuba
 
     monkeypatch.setattr(afhfit.reference.mitsuba, "CURVE_CACHE", tmp_path / "curves")
@@ -56,14 +56,14 @@ def centroid(weights: np.ndarray) -> float:
 def test_scene_dict_matches_the_scene(tmp_path):
     scene = make_scene()
     curves = tmp_path / "c.txt"
-    curves.write_text("0 -1 0 0.02\n0 1 0 0.02\n")
+    curves.write_text("0 -2 0 0.02\n0 -1 0 0.02\n0 1 0 0.02\n0 2 0 0.02\n")  # a B-spline needs 4 points
     d = mitsuba_scene_dict(scene, None, scene.lights[0], bsdf={"eumelanin": 0.3}, spp=4,
                            max_depth=12, seed=3, width=16, height=8, curves=curves)
     assert d["sensor"]["fov_axis"] == "x" and d["sensor"]["fov"] == 30.0
     assert (d["sensor"]["film"]["width"], d["sensor"]["film"]["height"]) == (16, 8)
     assert d["sensor"]["film"]["pixel_format"] == "rgba"
     assert d["integrator"] == {"type": "path", "max_depth": 12, "hide_emitters": True}
-    assert d["hair"]["type"] == "linearcurve" and d["hair"]["bsdf"]["type"] == "hair"
+    assert d["hair"]["type"] == "bsplinecurve" and d["hair"]["bsdf"]["type"] == "hair"
     np.testing.assert_allclose(d["light"]["direction"], scene.lights[0].direction)
     assert mi.load_dict(d) is not None
 

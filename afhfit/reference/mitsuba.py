@@ -2,8 +2,18 @@
 
 The scene is the afhfit scene exactly (CONTRACT.md): Mitsuba's ``perspective`` sensor with
 ``to_world = look_at(origin, target, up)`` and ``fov_axis = "x"``, one ``directional`` emitter per
-image, the groom as a ``linearcurve`` shape. Mitsuba is imported inside the functions: it is an
-optional dependency.
+image, the groom as a ``bsplinecurve`` shape through the groom's points. Mitsuba is imported
+inside the functions: it is an optional dependency.
+
+Why not ``linearcurve``, the polyline itself: Mitsuba 3.9.1's ``linearcurve`` leaves ``dp_du``
+unset, so the shading frame is built from the normal alone and its y axis, which the ``hair``
+BSDF takes for the fibre's axis, is the fibre's only where the hit is on the fibre's centre line
+and the fibre happens to lie in a plane with the frame's helper axis (measured: a fibre tilted
+0.3 rad gives a frame 6 degrees off at h = 0.7; a horizontal fibre's frame is perpendicular to
+it). ``bsplinecurve`` sets ``dp_du`` along the curve. Its control points are chosen so that the
+uniform cubic B-spline passes through every point of the groom (:func:`interpolating_bspline`):
+the rendered fibre is the polyline rounded at its joints, within a small fraction of a pixel of
+it for the bundled grooms.
 """
 
 from __future__ import annotations
@@ -35,7 +45,8 @@ BROWN_HAIR = {**BLOND_HAIR, "eumelanin": 1.3, "pheomelanin": 0.2}
 # Tried in this order; llvm needs libLLVM >= 16 (.ci/install-mitsuba-llvm), scalar needs nothing.
 VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 
-# Where linearcurve files are cached, one per groom (named by a hash of its arrays).
+CURVE_SHAPE = "bsplinecurve"  # not linearcurve: see the module docstring
+# Where curve files are cached, one per groom (named by a hash of its arrays).
 CURVE_CACHE = Path(tempfile.gettempdir()) / "afhfit-mitsuba-curves"
 
 
@@ -97,15 +108,54 @@ def groom_digest(groom) -> str:
     return h.hexdigest()[:16]
 
 
+def interpolating_bspline(groom):
+    """Control points of uniform cubic B-splines through every point of each strand, as a Groom
+    (n + 2 control points for a strand of n points; the diameters interpolated alike).
+
+    A uniform cubic B-spline is at its knots (c_{i-1} + 4 c_i + c_{i+1}) / 6. Requiring that to be
+    p_i at the n points, with the ends c_{-1} = 2 c_0 - c_1 and c_n = 2 c_{n-1} - c_{n-2} (so that
+    the curve starts at p_0 and ends at p_{n-1}, where the end rows reduce to c_0 = p_0 and
+    c_{n-1} = p_{n-1}), is one tridiagonal system per strand, solved for all strands at once: the
+    rows at strand ends couple nothing across strands.
+    """
+    from scipy.linalg import solve_banded
+
+    from ..groom.strands import Groom
+
+    n = groom.n_points
+    ends = np.zeros(n, bool)
+    ends[groom.offsets[:-1]] = True
+    ends[groom.offsets[1:] - 1] = True
+    bands = np.zeros((3, n))
+    bands[1] = np.where(ends, 1.0, 4.0 / 6.0)
+    bands[0, 1:] = np.where(ends[:-1], 0.0, 1.0 / 6.0)  # above the diagonal: row i, column i + 1
+    bands[2, :-1] = np.where(ends[1:], 0.0, 1.0 / 6.0)  # below: row i + 1, column i
+    values = np.column_stack([groom.points.astype(np.float64), groom.diameters.astype(np.float64)])
+    control = solve_banded((1, 1), bands, values)
+    first, last = groom.offsets[:-1], groom.offsets[1:] - 1
+    before = 2.0 * control[first] - control[first + 1]
+    after = 2.0 * control[last] - control[last - 1]
+    counts = np.diff(groom.offsets) + 2
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    out = np.empty((offsets[-1], 4))
+    out[offsets[:-1]] = before
+    out[offsets[1:] - 1] = after
+    inner = np.ones(offsets[-1], bool)
+    inner[offsets[:-1]] = inner[offsets[1:] - 1] = False
+    out[inner] = control
+    return Groom(out[:, :3].astype(np.float32), np.maximum(out[:, 3], 0.0).astype(np.float32), offsets)
+
+
 def curve_file(groom, directory: Path | None = None) -> Path:
-    """The groom as a Mitsuba ``linearcurve`` text file, written once per groom and then reused."""
+    """The groom as a Mitsuba ``bsplinecurve`` text file through its points
+    (:func:`interpolating_bspline`), written once per groom and then reused."""
     from ..groom.mitsuba import write_mitsuba_curves
 
     directory = Path(directory) if directory is not None else CURVE_CACHE
     directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"groom-{groom_digest(groom)}.txt"
+    path = directory / f"bspline-{groom_digest(groom)}.txt"
     if not path.exists():
-        write_mitsuba_curves(groom, path)  # atomic: a concurrent reader never sees half a file
+        write_mitsuba_curves(interpolating_bspline(groom), path)  # atomic: never half a file
     return path
 
 
@@ -172,7 +222,7 @@ def mitsuba_scene_dict(
             "irradiance": rgb_spectrum(light.irradiance),
         },
         "hair": {
-            "type": "linearcurve",
+            "type": CURVE_SHAPE,
             "filename": str(curves if curves is not None else curve_file(groom)),
             "bsdf": {"type": "hair", **bsdf},
         },
