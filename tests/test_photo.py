@@ -14,11 +14,12 @@ import afhfit.render as rendering
 from afhfit.cli import main
 from afhfit.errors import InputError
 from afhfit.fit import data as fit_data_module
+from afhfit.fit import fit_data
 from afhfit.fit.data import backdrop_colour, read_reference_set
 from afhfit.fit.problem import render_images, split_residual_data
 from afhfit.fit.report import split_scores
 from afhfit.fit.params import parametrisation
-from afhfit.fit.residuals import pyramid_residuals, residual_functions
+from afhfit.fit.residuals import pyramid_residuals, relative_rmse, residual_functions
 from afhfit.fit.settings import FitSettings
 from afhfit.io.images import clipped_pixels, read_image, srgb_to_linear
 from afhfit.scene import load_scene
@@ -203,3 +204,19 @@ def test_bad_photo_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, li
 def test_bad_photo_input_in_python_is_an_input_error(tmp_path):
     with pytest.raises(InputError, match="saturation"):
         load_scene(write_photo_scene(tmp_path, ["saturation = 1.5"]))
+
+
+def test_a_fit_to_photographs_finds_the_material_of_the_clean_images():
+    """Photographed references (gains, backdrop, clipped highlights): the fitted preset renders
+    the clean images (hair over black, no camera) of lights it did not see."""
+    truth = afc.params_from_values(TRUTH, "truth")
+    gain, background = [1.8, 1.5, 1.3], [0.2, 0.2, 0.25]
+    train, heldout = (photo_split(truth, gain, background, seed=seed) for seed in (0, 1))
+    assert train.clipped.any() and heldout.clipped.any()
+    data = fit_data_module.FitData(train, heldout)
+    settings = FitSettings(levels=1, max_steps=60, rtol=1e-5, atol=1e-8, heldout_every=0.0)
+    result = fit_data(data, "afc", afc.params_from_values({}, "start"), settings, ("lm",), progress=None)
+    clean = np.asarray(render_images(shader_for("afc", truth), truth, heldout.prepared))
+    fitted = np.asarray(render_images(shader_for("afc", result.preset.params), result.preset.params, heldout.prepared))
+    for k in range(len(heldout.light_names)):
+        assert relative_rmse(fitted[k], clean[k], heldout.mask[k] | heldout.clipped[k]) < 5e-3

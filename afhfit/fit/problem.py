@@ -7,8 +7,9 @@ the same point and minimise the same loss:
    ``shader_for`` so that components fixed off are not computed at all;
 2. the initial guess: the start preset (shader defaults, or ``[fit] start``) with every
    brightness control scaled by sum(reference) / sum(render) over the train lights' masks (the
-   image is linear in that common scale, params.brightness_controls), so that the solver starts
-   with the right exposure and spends its steps on shape and colour;
+   image is linear in that common scale, params.brightness_controls; for a photograph, the
+   reference less the backdrop over the render times the camera's gain), so that the solver
+   starts with the right exposure and spends its steps on shape and colour;
 3. controls the images cannot see (a glint width with the glints fixed off, say): their
    Jacobian columns at the start are exactly zero, so they are frozen too, and reported, instead
    of leaving exact null directions to the solver. (The same compiled J^T J serves the
