@@ -18,8 +18,7 @@ from afhfit.fit import fit_data
 from afhfit.fit.data import backdrop_colour, read_reference_set
 from afhfit.fit.problem import render_images, split_residual_data
 from afhfit.fit.report import split_scores
-from afhfit.fit.params import parametrisation
-from afhfit.fit.residuals import pyramid_residuals, relative_rmse, residual_functions
+from afhfit.fit.residuals import pyramid_jacobian, pyramid_residuals, relative_rmse
 from afhfit.fit.settings import FitSettings
 from afhfit.io.images import clipped_pixels, read_image, srgb_to_linear
 from afhfit.scene import load_scene
@@ -85,22 +84,25 @@ def test_the_backdrop_is_composited_at_the_hair_s_edges():
 
 
 def test_the_jacobian_carries_the_camera_gain():
-    """The written-out Jacobian (residuals.pyramid_jacobian) of a photographed split against
-    forward-mode autodiff of the same residuals, along a random direction."""
+    """residuals.pyramid_jacobian of a photographed split (gain, backdrop offset, clipped blocks)
+    against forward-mode autodiff of pyramid_residuals, for images linear in y (the chain rule
+    through the camera's map and the encoding is what is tested, not the renderer)."""
     truth = afc.params_from_values(TRUTH, "truth")
-    split = photo_split(truth, [0.5, 0.45, 0.6], [0.3, 0.25, 0.2], size=16, saturation=2.0)
-    free = frozenset({"r_shift", "tt_intensity", "back_intensity", "trt_color"})
-    start = afc.params_from_values({}, "start")
-    shader = shader_for("afc", start, free)
-    par = parametrisation(start, free, shader)
-    functions = residual_functions(shader, par)
-    args = (split_residual_data(split, FitSettings(levels=2, pixels=0)), jnp.ones(2))
-    y = jnp.asarray(par.coordinates(start))
-    tangent = jnp.asarray(np.random.default_rng(0).normal(size=y.shape), jnp.float32)
-    _, written = functions.with_jacobian(y, args)
-    _, autodiff = jax.jvp(lambda z: functions.plain(z, args), (y,), (tangent,))
-    np.testing.assert_allclose(np.asarray(written @ tangent), np.asarray(autodiff), rtol=2e-3,
-                               atol=2e-4 * float(jnp.abs(autodiff).max()))
+    split = photo_split(truth, [1.5, 1.2, 0.9], [0.3, 0.25, 0.2], size=16)
+    assert split.clipped.any()
+    lights, height, width, _ = split.references.shape
+    rng = np.random.default_rng(0)
+    base = jnp.asarray(split.references * 0.9 + 0.01, jnp.float32)
+    slopes = jnp.asarray(rng.normal(0.0, 0.01, (lights, height * width, 3, 4)), jnp.float32)
+
+    def images(y):
+        return base + jnp.einsum("lpcn,n->lpc", slopes, y).reshape(base.shape)
+
+    data, weights = split_residual_data(split, FitSettings(levels=2, pixels=0)), jnp.ones(2)
+    y = jnp.asarray(rng.normal(size=4), jnp.float32)
+    written = pyramid_jacobian(images(y), slopes, data, weights)
+    autodiff = jax.jacfwd(lambda z: pyramid_residuals(images(z), data, weights))(y)
+    np.testing.assert_allclose(np.asarray(written), np.asarray(autodiff), rtol=1e-4, atol=1e-6)
 
 
 # ---------------------------------------------------------------- reading photographs
