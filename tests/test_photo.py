@@ -15,12 +15,13 @@ from afhfit.cli import main
 from afhfit.errors import InputError
 from afhfit.fit import data as fit_data_module
 from afhfit.fit import fit_data
-from afhfit.fit.data import backdrop_colour, read_reference_set
+from afhfit.fit.data import backdrop_colour, photo_summary, read_reference_set
+from afhfit.fit.figures import CLIPPED_COLOUR, comparison_figure
 from afhfit.fit.problem import render_images, split_residual_data
 from afhfit.fit.report import split_scores
 from afhfit.fit.residuals import pyramid_jacobian, pyramid_residuals, relative_rmse
 from afhfit.fit.settings import FitSettings
-from afhfit.io.images import clipped_pixels, read_image, srgb_to_linear
+from afhfit.io.images import clipped_pixels, read_image, srgb_to_linear, write_image
 from afhfit.scene import load_scene
 from afhfit.shading import afc, shader_for
 
@@ -222,3 +223,34 @@ def test_a_fit_to_photographs_finds_the_material_of_the_clean_images():
     fitted = np.asarray(render_images(shader_for("afc", result.preset.params), result.preset.params, heldout.prepared))
     for k in range(len(heldout.light_names)):
         assert relative_rmse(fitted[k], clean[k], heldout.mask[k] | heldout.clipped[k]) < 5e-3
+
+
+def test_references_with_alpha_keep_a_black_backdrop_under_photo(tmp_path):
+    """[photo] gains on path-traced references (alpha over black): the default backdrop is black,
+    the mask the alpha."""
+    image = np.zeros((SIZE, SIZE, 4), np.float32)
+    image[4:12, 4:12] = (0.3, 0.2, 0.1, 1.0)
+    write_image(tmp_path / "front.exr", image)
+    write_image(tmp_path / "back.exr", image)
+    path = write_photo_scene(tmp_path, ["exposure = 2.0"])
+    path.write_text(path.read_text().replace(".jpg", ".exr"))
+    scene = load_scene(path)
+    refs = read_reference_set(scene, scene.lights, FitSettings())
+    assert refs.mask_sources == ("alpha", "alpha")
+    np.testing.assert_array_equal(refs.background, np.zeros((2, 3)))
+    assert photo_summary(scene.photo)["background"].startswith("outside-matte")
+
+
+def test_the_comparison_figure_marks_the_clipped_pixels():
+    reference = np.full((8, 8, 3), 0.2)
+    clipped = np.zeros((8, 8), bool)
+    clipped[2, 3] = True
+    rows = [{"name": "front", "split": "train", "reference": reference, "render": reference * 1.1,
+             "mask": ~clipped, "clipped": clipped, "exposure": 1.0}]
+    figure = comparison_figure(rows)
+    photo_axis, fit_axis, difference_axis = figure.axes[:3]
+    assert photo_axis.get_title().endswith("photo") and "photographed" in fit_axis.get_title()
+    for axis in (photo_axis, difference_axis):
+        overlay = axis.images[-1].get_array()
+        assert overlay.shape == (8, 8, 4) and tuple(overlay[2, 3]) == CLIPPED_COLOUR and overlay[..., 3].sum() == 1
+    assert len(fit_axis.images) == 1  # the fit as the camera records it, nothing drawn over it

@@ -126,6 +126,8 @@ def photo_summary(photo) -> dict | None:
     values["white_balance"] = [float(v) for v in photo.white_balance]
     if isinstance(photo.background, tuple):
         values["background"] = [float(v) for v in photo.background]
+    elif photo.background is None:
+        values["background"] = f"{OUTSIDE_MATTE} (default; black where a reference has alpha)"
     return values
 
 
