@@ -177,6 +177,20 @@ def test_photo_references_read_with_the_matte_backdrop_and_clipping(tmp_path):
     np.testing.assert_allclose(read_reference_set(given, given.lights, FitSettings()).background, [[0.1, 0.2, 0.3]] * 2)
 
 
+def test_a_light_s_own_matte_wins_over_the_scene_s(tmp_path):
+    path = write_photo_scene(tmp_path, ['matte = "matte.png"'])
+    own = np.zeros((SIZE, SIZE, 1), np.uint8)
+    own[0:3, 0:3] = 255
+    write_uint8(tmp_path / "own.png", own)
+    path.write_text(path.read_text().replace('reference = "back.jpg"', 'reference = "back.jpg"\nmatte = "own.png"'))
+    scene = load_scene(path)
+    refs = read_reference_set(scene, scene.lights, FitSettings())
+    assert refs.coverage[0].sum() == 64 and refs.coverage[1].sum() == 9
+    write_uint8(tmp_path / "own.png", np.zeros((SIZE, SIZE, 1), np.uint8))
+    with pytest.raises(InputError, match=r"\[\[light\]\] 'back'.matte: matte .*own.png is empty"):
+        read_reference_set(scene, scene.lights, FitSettings())
+
+
 def test_without_matte_or_alpha_the_mask_is_guessed(tmp_path):
     scene = load_scene(write_photo_scene(tmp_path, ["exposure = 1.0"]))
     assert read_reference_set(scene, scene.lights, FitSettings()).mask_sources == ("threshold (guessed)",) * 2
@@ -192,6 +206,8 @@ def test_without_matte_or_alpha_the_mask_is_guessed(tmp_path):
         (["exposures = 1.0"], {}, r"scene.toml: \[photo\]: unknown key 'exposures'"),
         (["white_balance = [1.0, 0.0, 1.0]"], {}, r"scene.toml: \[photo\].white_balance: every gain must be positive"),
         (['matte = "nowhere.png"'], {}, r"scene.toml: \[photo\].matte: no such image file"),
+        (['background = "grey"'], {}, r"scene.toml: \[photo\].background \(linear RGB or 'outside-matte'\): expected 3"),
+        (["background = [0.1, -0.2, 0.1]"], {}, r"scene.toml: \[photo\].background: must not be negative"),
     ],
 )
 def test_bad_photo_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, lines, kwargs, message):
