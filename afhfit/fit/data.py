@@ -26,7 +26,7 @@ from ..scene import OUTSIDE_MATTE, Light, Scene
 from .residuals import hair_mask, reference_coverage
 from .settings import FitSettings
 
-MASK_SOURCES = ("alpha", "matte", "threshold (guessed)")
+GUESSED = "threshold (guessed)"  # the mask source of a reference with neither matte nor alpha
 BACKDROP_MARGIN = 3  # pixels between the matte's hair and the backdrop pixels that estimate its colour
 
 
@@ -172,7 +172,7 @@ def read_reference_set(scene: Scene, lights, settings: FitSettings) -> Reference
     rgb, alphas = read_references(scene, lights)
     mattes = [matte_of(scene, light) for light in lights]
     coverage = reference_coverage(rgb, [m if m is not None else a for m, a in zip(mattes, alphas)], settings.mask_threshold)
-    sources = tuple("matte" if m is not None else "alpha" if a is not None else "threshold (guessed)"
+    sources = tuple("matte" if m is not None else "alpha" if a is not None else GUESSED
                     for m, a in zip(mattes, alphas))
     photo = scene.photo
     if photo is None:

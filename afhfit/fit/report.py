@@ -34,6 +34,7 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from ..errors import InputError
 from ..io.atomic import write_text_atomic
 from ..io.images import REC709_LUMINANCE, linear_to_srgb
+from .data import GUESSED
 from .residuals import box_downsample, coarse_mask, hair_mask, relative_rmse
 
 REPORT_FORMAT = "afhfit-fit-report"
@@ -93,8 +94,8 @@ def appearance_error(render: np.ndarray, reference: np.ndarray, mask: np.ndarray
     box4 is the 4 x 4 block mean (residuals.box_downsample), taken in linear radiance before
     the exposure and the encoding; a block counts when at least half of it is masked and none of
     it is ``clipped`` (residuals.coarse_mask). One exposure, the reference's, for both images:
-    scaling both by the same factor leaves the error unchanged, and a render k times too bright
-    is as wrong under any exposure of the pair. Values: 0 and 1 for identical images.
+    scaling both by the same factor leaves the error unchanged, while a render that is too bright
+    or too dark counts as such. Identical images give 0 and 1.
     """
     exposure = display_exposure(reference, mask)
     coarse = [box_downsample(np.asarray(x, np.float64)[None], COARSE_FACTOR)[0] for x in (render, reference)]
@@ -187,7 +188,7 @@ def format_table(lights: list[dict], summaries: dict) -> str:
 
 def mask_notes(lights: list[dict]) -> list[str]:
     """Lines saying which masks were guessed and how many hair pixels were left out as clipped."""
-    guessed = [row["name"] for row in lights if row.get("mask") == "threshold (guessed)"]
+    guessed = [row["name"] for row in lights if row.get("mask") == GUESSED]
     clipped = [f"{row['name']} {row['clipped_pixels']}" for row in lights if row.get("clipped_pixels")]
     notes = []
     if guessed:
