@@ -2,7 +2,9 @@
 backdrop, camera gains and clipped highlights, in the residuals, the scores and on bad input."""
 
 import dataclasses
+import json
 import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -270,3 +272,20 @@ def test_the_comparison_figure_marks_the_clipped_pixels():
         overlay = axis.images[-1].get_array()
         assert overlay.shape == (8, 8, 4) and tuple(overlay[2, 3]) == CLIPPED_COLOUR and overlay[..., 3].sum() == 1
     assert len(fit_axis.images) == 1  # the fit as the camera records it, nothing drawn over it
+
+
+def test_the_bundled_photo_set_is_photo_like_and_read_as_it_was_made():
+    """configs/photo.toml: JPEGs without alpha, one matte, clipped highlights, and the backdrop
+    estimated from the pixels outside the matte equal to the one reference_images/photo was made
+    with (settings.json)."""
+    root = Path(__file__).resolve().parents[1]
+    made = json.loads((root / "reference_images" / "photo" / "settings.json").read_text())
+    scene = load_scene(root / "configs" / "photo.toml")
+    assert [light.name for light in scene.lights] == [light.name for light in load_scene(root / "configs" / "brown.toml").lights]
+    refs = read_reference_set(scene, scene.lights, FitSettings())
+    assert set(refs.mask_sources) == {"matte"}
+    np.testing.assert_allclose(refs.gain, made["exposure"] * np.asarray(made["white_balance"]), rtol=1e-6)
+    np.testing.assert_allclose(refs.background, np.broadcast_to(made["background"], refs.background.shape), atol=0.003)
+    hair = refs.coverage >= 0.5
+    clipped = (refs.clipped & hair).sum(axis=(1, 2)) / hair.sum(axis=(1, 2))
+    assert np.all(clipped > 0) and np.all(clipped < 0.05)
