@@ -57,14 +57,15 @@ def test_agrees_with_mitsubas_intersector(tmp_path):
     light must give the same answer wherever the ray does not graze a fibre's edge."""
     mi = pytest.importorskip("mitsuba")
     mi.set_variant("scalar_rgb")
-    from afhfit.reference.mitsuba import curve_file
+    from afhfit.groom.mitsuba import write_mitsuba_curves
 
     groom = wavy_groom(n_strands=400, diameter=0.02)
     rng = np.random.default_rng(1)
     points, _, ids = points_on(groom, 1500, rng)
     ours = lit_directly(groom, LIGHT, points, ids)
-    scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve",
-                                                     "filename": str(curve_file(groom, tmp_path))}})
+    # the polyline itself, as the ribbons are (reference.mitsuba.curve_file is a B-spline's control points)
+    write_mitsuba_curves(groom, tmp_path / "fibres.txt")
+    scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve", "filename": str(tmp_path / "fibres.txt")}})
     theirs = np.array([not scene.ray_test(mi.Ray3f(mi.Point3f(*map(float, p)), mi.Vector3f(*map(float, -LIGHT))))
                        for p in points])
     assert 0.2 < theirs.mean() < 0.8  # the test says something: both outcomes are common

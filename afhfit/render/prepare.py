@@ -39,7 +39,7 @@ from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
 from .shadow_rays import hairs_in_the_way, lit_directly
-from .shadows import hair_counts, shadow_grid
+from .shadows import build_grid, grid_layout, look_up_counts, segments_in_front, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
 PROGRESS_SEGMENTS = 200_000  # grooms of at least this many points report each step on stderr
@@ -111,10 +111,13 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
             g = loaded.groom()
 
             def counts_toward(j):
-                grid = grids[j].result() if j in grids and not grids[j].cancelled() else None
-                count = hair_counts(g, lights[j].direction, settings.shadow_resolution,
-                                    frags.position, frags.tangent, frags.diameter, grid)
-                lit = lit_directly(g, lights[j].direction, frags.position, frags.strand_id)
+                # one light-space layout and one culling serve the grid and the shadow rays
+                layout = grid_layout(g, lights[j].direction, settings.shadow_resolution)
+                in_front = segments_in_front(g, layout, frags.position)
+                built = grids[j].result() if j in grids and not grids[j].cancelled() else None
+                grid = built if built is not None else build_grid(g, layout, in_front)
+                count = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
+                lit = lit_directly(g, lights[j].direction, frags.position, frags.strand_id, in_front)
                 return hairs_in_the_way(lit, count)
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):

@@ -7,7 +7,11 @@ few visible points read zero where a ray finds a gap. Measured on the 100k-stran
 `front` light beside the camera: the grid gave 7% of the visible hair (by weight) a count below
 0.05, where these rays find 62% of it lit.
 
-The rays are Embree's (the ``embreex`` binding, triangles only). Seen from a directional light a
+The rays are Embree's, from the library the ``embreex`` wheel ships, called through ctypes
+(:class:`RibbonScene`): embreex's own TriangleMesh copies the arrays into Embree one Python
+indexing at a time (about 1 us per vertex and per triangle, 4-8 s a light for the wig) and holds
+the GIL while building and casting; shared buffers cost nothing, and ctypes lets other lights'
+work run beside the build and the casts. Seen from a directional light a
 round fibre of diameter d is a band of width d across its projected axis, whatever its
 orientation, so each segment is laid out as the ribbon of that band: a quad through the fibre's
 axis, spanned by the axis and b = normalize(t x w), the direction across both the fibre and the
@@ -26,79 +30,182 @@ light along a fibre, where its ribbon stands edge-on in the ray's path, from dar
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
+from pathlib import Path
+
 import numpy as np
 
 from ..groom.strands import Groom
-from .shadows import beyond_lookups, deepest_lookup_bins, grid_layout, segment_starts
+from .shadows import grid_layout, segment_starts, segments_in_front
 
 STEP_OVER = 1e-6  # world units past a stepped-over hit
 CULL_RESOLUTION = 256  # light-space cells across the groom for leaving out segments behind every fragment
 MAX_STEPS = 16  # own-strand hits stepped over per ray (rays still on the own strand then count as lit)
 
+# Embree 4's C API (rtcore_*.h): the enum values and the layout of a packet of 16 rays, RTCRayHit16:
+# ray fields org_x, org_y, org_z, tnear, dir_x, dir_y, dir_z, time, tfar, mask, id, flags, then hit
+# fields Ng_x, Ng_y, Ng_z, u, v, primID, geomID, instID (and instPrimID in builds with instance
+# arrays: room is left for it), 16 lanes each, 64-byte aligned.
+GEOMETRY_TRIANGLE, BUFFER_INDEX, BUFFER_VERTEX = 0, 0, 1
+FORMAT_UINT3, FORMAT_FLOAT3 = 0x5003, 0x9003
+SCENE_FLAG_ROBUST = 1 << 2  # as embreex sets it
+INVALID_ID = 0xFFFFFFFF
+LANES = 16
+TFAR, MASK, PRIM_ID, GEOM_ID, INST_ID = 8, 9, 17, 18, 19  # fields, in units of LANES 4-byte words
+PACKET_WORDS = (12 + 9) * LANES
 
-def fibre_ribbons(groom: Groom, direction: np.ndarray, kept: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The groom as ribbons facing the light travelling along ``direction``.
 
-    Returns vertices (2P, 3) float32 (point k at p_k + r_k b_k, then p_k - r_k b_k), triangles
-    (2G, 3) int32 (two per segment, or per segment whose ``kept`` is true) and the strand of each
-    triangle (2G,) int32.
+@functools.cache
+def embree() -> ctypes.CDLL:
+    """Embree 4, as the embreex wheel ships it (embreex.libs/), else the system's."""
+    import embreex
+
+    shipped = sorted((Path(embreex.__file__).parent.parent / "embreex.libs").glob("libembree4*"))
+    name = str(shipped[0]) if shipped else ctypes.util.find_library("embree4")
+    if name is None:
+        raise ImportError("afhfit's shadow rays need Embree 4: install embreex (pip install embreex)")
+    lib = ctypes.CDLL(name)  # ctypes releases the GIL for every call
+    handle, uint, size = ctypes.c_void_p, ctypes.c_uint, ctypes.c_size_t
+    for function, result, arguments in [
+        ("rtcNewDevice", handle, [ctypes.c_char_p]), ("rtcGetDeviceError", ctypes.c_int, [handle]),
+        ("rtcNewScene", handle, [handle]), ("rtcSetSceneFlags", None, [handle, ctypes.c_int]),
+        ("rtcNewGeometry", handle, [handle, ctypes.c_int]),
+        ("rtcSetSharedGeometryBuffer", None, [handle, ctypes.c_int, uint, ctypes.c_int, handle, size, size, size]),
+        ("rtcCommitGeometry", None, [handle]), ("rtcAttachGeometry", uint, [handle, handle]),
+        ("rtcReleaseGeometry", None, [handle]), ("rtcCommitScene", None, [handle]),
+        ("rtcReleaseScene", None, [handle]), ("rtcIntersect16", None, [handle, handle, handle, handle]),
+    ]:
+        f = getattr(lib, function)
+        f.restype, f.argtypes = result, arguments
+    return lib
+
+
+@functools.cache
+def embree_device() -> int:
+    """One Embree device for the process (scenes on it may be built and traced from any thread)."""
+    device = embree().rtcNewDevice(None)
+    if not device:
+        raise RuntimeError("Embree could not create a device")
+    return device
+
+
+class RibbonScene:
+    """An Embree scene of one triangle mesh, its vertex and index arrays shared, not copied (they
+    are kept here for the scene's life)."""
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
+        lib, device = embree(), embree_device()
+        # Embree reads vertices 16 bytes at a time: rows of 4 floats, and a spare row at the end
+        self._vertices = np.zeros((len(vertices) + 1, 4), np.float32)
+        self._vertices[:-1, :3] = vertices
+        self._triangles = np.ascontiguousarray(triangles, np.uint32)
+        self.scene = lib.rtcNewScene(device)
+        lib.rtcSetSceneFlags(self.scene, SCENE_FLAG_ROBUST)
+        geometry = lib.rtcNewGeometry(device, GEOMETRY_TRIANGLE)
+        lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_VERTEX, 0, FORMAT_FLOAT3, self._vertices.ctypes.data, 0, 16, len(vertices))
+        lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_INDEX, 0, FORMAT_UINT3, self._triangles.ctypes.data, 0, 12, len(triangles))
+        lib.rtcCommitGeometry(geometry)
+        lib.rtcAttachGeometry(self.scene, geometry)
+        lib.rtcReleaseGeometry(geometry)
+        lib.rtcCommitScene(self.scene)  # the BVH build, on Embree's threads
+        if (error := lib.rtcGetDeviceError(device)) != 0:
+            raise RuntimeError(f"Embree failed to build the fibres' scene (error {error})")
+
+    def __del__(self):
+        if getattr(self, "scene", None):
+            embree().rtcReleaseScene(self.scene)
+
+    def first_hits(self, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The first triangle (its index, -1 if none) each ray origin + t direction, t in [0, inf),
+        meets, and its t; rays from (N, 3) ``origin``, all along ``direction`` (3,)."""
+        n = len(origin)
+        packets = max(1, -(-n // LANES))
+        words = np.zeros(packets * PACKET_WORDS + LANES, np.float32)
+        start = (-words.ctypes.data % 64) // 4
+        rays = words[start:start + packets * PACKET_WORDS].reshape(packets, PACKET_WORDS // LANES, LANES)
+        lanes = np.zeros((3, packets * LANES), np.float32)
+        lanes[:, :n] = origin.T
+        rays[:, 0:3] = lanes.reshape(3, packets, LANES).transpose(1, 0, 2)
+        rays[:, 4:7] = np.asarray(direction, np.float32)[None, :, None]
+        rays[:, TFAR] = 1e37  # as embreex: no end
+        ids = rays.view(np.uint32)
+        ids[:, MASK] = INVALID_ID  # every mask bit: the ray meets every geometry
+        ids[:, PRIM_ID:INST_ID + 1] = INVALID_ID
+        valid = np.zeros(packets * LANES + LANES, np.int32)
+        offset = (-valid.ctypes.data % 64) // 4
+        valid = valid[offset:offset + packets * LANES]
+        valid[:n] = -1
+        intersect, scene = embree().rtcIntersect16, self.scene
+        for p in range(packets):
+            intersect(valid.ctypes.data + 4 * LANES * p, scene, rays.ctypes.data + 4 * PACKET_WORDS * p, None)
+        primitive = ids[:, PRIM_ID].reshape(-1)[:n].astype(np.int64)
+        missed = ids[:, GEOM_ID].reshape(-1)[:n] == INVALID_ID
+        return np.where(missed, -1, primitive), rays[:, TFAR].reshape(-1)[:n].copy()
+
+
+def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The segments starting at points ``first`` (default: all, as shadows.segment_starts) as
+    ribbons facing the light travelling along ``direction``.
+
+    Returns vertices (2Q, 3) float32 for the Q points those segments use (point k at
+    p_k + r_k b_k, then every p_k - r_k b_k), triangles (2G, 3) int32 (two per segment) and the
+    strand of each triangle (2G,) int32. b_k comes from the mean tangent at p_k over both of its
+    segments, whether they are among ``first`` or not, so a culled groom's ribbons are the whole
+    groom's.
     """
     w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
     points = groom.points.astype(np.float64)
-    n = groom.n_points
-    is_start = np.ones(n, bool)
-    is_start[groom.offsets[1:] - 1] = False  # a strand's last point starts no segment
-    first = np.flatnonzero(is_start)
-    segment = points[first + 1] - points[first]
-    tangent = np.zeros_like(points)  # at each point, the sum of its segments: the mean direction
-    tangent[first] += segment  # each index once per statement: no np.add.at needed
-    tangent[first + 1] += segment
+    is_start = np.zeros(groom.n_points + 1, bool)  # a spare False: the point after the last
+    is_start[segment_starts(groom)] = True
+    first = np.flatnonzero(is_start) if first is None else first
+    used = np.zeros(groom.n_points, bool)
+    used[first] = used[first + 1] = True
+    point = np.flatnonzero(used)
+    vertex = np.cumsum(used) - 1  # a used point's row among the used
+    # the sum of a point's segments, the one it starts and the one it ends: the mean direction
+    after, before = is_start[point], is_start[point - 1]  # is_start[-1], the spare, is False
+    tangent = np.zeros((len(point), 3))
+    tangent[after] = points[point[after] + 1] - points[point[after]]
+    tangent[before] += points[point[before]] - points[point[before] - 1]
     across = np.cross(tangent, w)
     length = np.linalg.norm(across, axis=1, keepdims=True)
     # a fibre along the light: any direction across the light will do, its band is a point anyway
     fallback = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
     across = np.where(length > 1e-12, across / np.maximum(length, 1e-30), fallback / np.linalg.norm(fallback))
-    half_width = 0.5 * groom.diameters.astype(np.float64)[:, None] * across
-    first = first if kept is None else first[kept]
-    vertices = np.concatenate([points + half_width, points - half_width]).astype(np.float32)
-    triangles = np.concatenate([np.stack([first, first + 1, n + first], 1),
-                                np.stack([first + 1, n + first + 1, n + first], 1)]).astype(np.int32)
+    half_width = 0.5 * groom.diameters[point].astype(np.float64)[:, None] * across
+    vertices = np.concatenate([points[point] + half_width, points[point] - half_width]).astype(np.float32)
+    a, b, q = vertex[first], vertex[first + 1], len(point)
+    triangles = np.concatenate([np.stack([a, b, q + a], 1), np.stack([b, q + b, q + a], 1)]).astype(np.int32)
     strand_of_point = np.repeat(np.arange(groom.n_strands, dtype=np.int32), np.diff(groom.offsets))
     return vertices, triangles, np.tile(strand_of_point[first], 2)
 
 
-def lit_directly(groom: Groom, direction: np.ndarray, position: np.ndarray, strand_id: np.ndarray) -> np.ndarray:
+def lit_directly(groom: Groom, direction: np.ndarray, position: np.ndarray, strand_id: np.ndarray,
+                 first: np.ndarray | None = None) -> np.ndarray:
     """Whether the ray from each fragment's point ``position`` (on its fibre's axis) toward the
     light travelling along ``direction`` leaves the groom without meeting another fibre; (F,) bool.
 
-    Segments lying, whole, deeper (farther from the light) than every fragment around them cannot
-    be in the way of any ray, and are left out of the ray-tracing structure, whose build is most of
-    the cost (shadows.beyond_lookups; about half the wig under a light from the camera's side).
+    Only the segments that can be between a fragment and the light are laid out for the rays
+    (``first``, their first points: shadows.segments_in_front, computed here on a grid of
+    CULL_RESOLUTION if not given): the build of the ray-tracing structure grows with them, and
+    about 60% of the wig lies behind every fragment under a light from the camera's side.
     """
-    import embreex.rtcore_scene as rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
-    layout = grid_layout(groom, direction, CULL_RESOLUTION)
-    points = layout.grid_coordinates(groom.points)
-    first = segment_starts(groom)
-    deepest = deepest_lookup_bins(layout.grid_coordinates(position).T, layout.shape)
-    kept = ~beyond_lookups(points[:, first], points[:, first + 1], deepest)
-    vertices, triangles, triangle_strand = fibre_ribbons(groom, direction, kept)
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, vertices, triangles)
+    if first is None:
+        first = segments_in_front(groom, grid_layout(groom, direction, CULL_RESOLUTION), position)
+    vertices, triangles, triangle_strand = fibre_ribbons(groom, direction, first)
+    scene = RibbonScene(vertices, triangles)
     w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
     origin = position.astype(np.float64)
     lit = np.zeros(len(origin), bool)
     open_rays = np.arange(len(origin))
-    to_light = np.broadcast_to(-w, origin.shape).astype(np.float32)
     for _ in range(MAX_STEPS):
-        hit = scene.run(origin[open_rays].astype(np.float32), np.ascontiguousarray(to_light[open_rays]),
-                        query="INTERSECT", output=1)
-        blocked = hit["geomID"] >= 0
+        primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), -w)
+        blocked = primitive >= 0
         lit[open_rays[~blocked]] = True
-        distance = hit["tfar"].astype(np.float64)
-        own = blocked & (triangle_strand[np.maximum(hit["primID"], 0)] == strand_id[open_rays])
-        open_rays, distance = open_rays[own], distance[own]
+        own = blocked & (triangle_strand[np.maximum(primitive, 0)] == strand_id[open_rays])
+        open_rays, distance = open_rays[own], distance[own].astype(np.float64)
         if open_rays.size == 0:
             break
         origin[open_rays] -= (distance + STEP_OVER)[:, None] * w

@@ -101,13 +101,22 @@ def segment_starts(groom: Groom) -> np.ndarray:
     return np.flatnonzero(is_start)
 
 
-def build_grid(groom: Groom, layout: GridLayout, deepest_needed: np.ndarray | None = None) -> ShadowGrid:
-    """Deposit the segments' projected areas. With ``deepest_needed`` (n_u, n_v), the deepest bin
-    any lookup reads around each column, segments entirely beyond it are left out."""
+def segments_in_front(groom: Groom, layout: GridLayout, lookup_positions: np.ndarray) -> np.ndarray:
+    """The first points (as :func:`segment_starts`) of the segments that can lie between a point
+    of ``lookup_positions`` (F, 3) and the light: all but those deeper, whole, than every lookup
+    around their columns (:func:`beyond_lookups`). The grid deposits only these, and they are
+    the only fibres a shadow ray from those points can meet."""
     points = layout.grid_coordinates(groom.points)
     first = segment_starts(groom)
-    if deepest_needed is not None:
-        first = first[~beyond_lookups(points[:, first], points[:, first + 1], deepest_needed)]
+    deepest = deepest_lookup_bins(layout.grid_coordinates(lookup_positions).T, layout.shape)
+    return first[~beyond_lookups(points[:, first], points[:, first + 1], deepest)]
+
+
+def build_grid(groom: Groom, layout: GridLayout, first: np.ndarray | None = None) -> ShadowGrid:
+    """Deposit the projected areas of the segments starting at points ``first`` (default: every
+    segment; :func:`segments_in_front` leaves out those no lookup can read)."""
+    points = layout.grid_coordinates(groom.points)
+    first = segment_starts(groom) if first is None else first
     g0, g1 = points[:, first], points[:, first + 1]
     d0, d1 = groom.diameters[first], groom.diameters[first + 1]
     ends = np.vstack([g0, g1 - g0, d0[None], (d1 - d0)[None]]).astype(np.float32)  # u, v, k, du, dv, dk, d, dd
@@ -201,10 +210,8 @@ def shadow_grid(groom: Groom, direction: np.ndarray, resolution: int, lookup_pos
     what lookups there can read is deposited (the counts are the same; less work); without, it
     can be built before the points are known."""
     layout = grid_layout(groom, direction, resolution)
-    deepest = None
-    if lookup_positions is not None:
-        deepest = deepest_lookup_bins(layout.grid_coordinates(lookup_positions).T, layout.shape)
-    return build_grid(groom, layout, deepest)
+    first = None if lookup_positions is None else segments_in_front(groom, layout, lookup_positions)
+    return build_grid(groom, layout, first)
 
 
 def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: np.ndarray,
