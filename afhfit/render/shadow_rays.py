@@ -138,8 +138,9 @@ class RibbonScene:
         valid = valid[offset:offset + packets * LANES]
         valid[:n] = -1
         intersect, scene = embree().rtcIntersect16, self.scene
+        valid_at, rays_at = valid.ctypes.data, rays.ctypes.data  # each .ctypes costs microseconds
         for p in range(packets):
-            intersect(valid.ctypes.data + 4 * LANES * p, scene, rays.ctypes.data + 4 * PACKET_WORDS * p, None)
+            intersect(valid_at + 4 * LANES * p, scene, rays_at + 4 * PACKET_WORDS * p, None)
         primitive = ids[:, PRIM_ID].reshape(-1)[:n].astype(np.int64)
         missed = ids[:, GEOM_ID].reshape(-1)[:n] == INVALID_ID
         return np.where(missed, -1, primitive), rays[:, TFAR].reshape(-1)[:n].copy()
@@ -156,7 +157,6 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
     groom's.
     """
     w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
-    points = groom.points.astype(np.float64)
     is_start = np.zeros(groom.n_points + 1, bool)  # a spare False: the point after the last
     is_start[segment_starts(groom)] = True
     first = np.flatnonzero(is_start) if first is None else first
@@ -164,18 +164,23 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
     used[first] = used[first + 1] = True
     point = np.flatnonzero(used)
     vertex = np.cumsum(used) - 1  # a used point's row among the used
-    # the sum of a point's segments, the one it starts and the one it ends: the mean direction
+    # per coordinate, in float64: the sum of a point's segments, the one it starts and the one it
+    # ends (the mean direction), then b = t x w normalised
+    p = groom.points[point].T.astype(np.float64)
     after, before = is_start[point], is_start[point - 1]  # is_start[-1], the spare, is False
-    tangent = np.zeros((len(point), 3))
-    tangent[after] = points[point[after] + 1] - points[point[after]]
-    tangent[before] += points[point[before]] - points[point[before] - 1]
-    across = np.cross(tangent, w)
-    length = np.linalg.norm(across, axis=1, keepdims=True)
+    tangent = np.zeros_like(p)
+    tangent[:, after] = groom.points[point[after] + 1].T - p[:, after]
+    tangent[:, before] += p[:, before] - groom.points[point[before] - 1].T
+    across = np.stack([tangent[1] * w[2] - tangent[2] * w[1], tangent[2] * w[0] - tangent[0] * w[2],
+                       tangent[0] * w[1] - tangent[1] * w[0]])
+    length = np.sqrt(across[0] * across[0] + across[1] * across[1] + across[2] * across[2])
     # a fibre along the light: any direction across the light will do, its band is a point anyway
     fallback = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
-    across = np.where(length > 1e-12, across / np.maximum(length, 1e-30), fallback / np.linalg.norm(fallback))
-    half_width = 0.5 * groom.diameters[point].astype(np.float64)[:, None] * across
-    vertices = np.concatenate([points[point] + half_width, points[point] - half_width]).astype(np.float32)
+    along_light = length <= 1e-12
+    across = across / np.maximum(length, 1e-30)
+    across[:, along_light] = (fallback / np.linalg.norm(fallback))[:, None]
+    half_width = 0.5 * groom.diameters[point].astype(np.float64) * across
+    vertices = np.concatenate([p + half_width, p - half_width], axis=1).T.astype(np.float32)
     a, b, q = vertex[first], vertex[first + 1], len(point)
     triangles = np.concatenate([np.stack([a, b, q + a], 1), np.stack([b, q + b, q + a], 1)]).astype(np.int32)
     strand_of_point = np.repeat(np.arange(groom.n_strands, dtype=np.int32), np.diff(groom.offsets))
