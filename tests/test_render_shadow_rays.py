@@ -70,3 +70,27 @@ def test_agrees_with_mitsubas_intersector(tmp_path):
                        for p in points])
     assert 0.2 < theirs.mean() < 0.8  # the test says something: both outcomes are common
     assert np.mean(ours == theirs) > 0.97, (ours.mean(), theirs.mean())
+
+
+def test_embree_through_ctypes_agrees_with_embreex():
+    """RibbonScene (Embree's C API on shared buffers, 16-ray packets) against embreex's own mesh
+    and single rays, on random triangles: the same first triangle and distance for every ray."""
+    import embreex.rtcore_scene as rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    from afhfit.render.shadow_rays import RibbonScene
+
+    rng = np.random.default_rng(2)
+    corners = rng.uniform(-1, 1, (300, 1, 3)) + 0.2 * rng.normal(size=(300, 3, 3))
+    vertices = corners.reshape(-1, 3).astype(np.float32)
+    triangles = np.arange(len(vertices), dtype=np.int32).reshape(-1, 3)
+    origin = np.concatenate([rng.uniform(-1, 1, (1000, 2)), np.full((1000, 1), 3.0)], axis=1).astype(np.float32)
+    direction = np.array([0.1, -0.2, -1.0]) / np.linalg.norm([0.1, -0.2, -1.0])
+    primitive, distance = RibbonScene(vertices, triangles).first_hits(origin, direction)
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene, vertices, triangles)
+    theirs = scene.run(origin, np.tile(direction.astype(np.float32), (len(origin), 1)), query="INTERSECT", output=1)
+    assert 0.2 < np.mean(primitive >= 0) < 0.9  # both outcomes are common
+    np.testing.assert_array_equal(primitive, np.where(theirs["geomID"] >= 0, theirs["primID"], -1))
+    hit = primitive >= 0
+    np.testing.assert_array_equal(distance[hit], theirs["tfar"][hit])
