@@ -9,11 +9,11 @@ few visible points read zero where a ray finds a gap. Measured on the 100k-stran
 
 The rays are Embree's, from the library the ``embreex`` wheel ships, called through ctypes
 (:class:`RibbonScene`): embreex's own TriangleMesh copies the arrays into Embree one Python
-indexing at a time (about 1 us per vertex and per triangle, 4-8 s a light for the wig) and holds
-the GIL while building and casting; shared buffers cost nothing, and ctypes lets other lights'
-work run beside the build and the casts. Seen from a directional light a
-round fibre of diameter d is a band of width d across its projected axis, whatever its
-orientation, so each segment is laid out as the ribbon of that band: a quad through the fibre's
+indexing at a time (0.5-1 us per vertex and per triangle, 3-8 s a light for the wig on the
+shared 2-core machine) and holds the GIL while building and casting; shared buffers cost
+nothing, and ctypes lets other lights' work run beside the build and the casts. Seen from a
+directional light a round fibre of diameter d is a band of width d across its projected axis,
+whatever its orientation, so each segment is laid out as the ribbon of that band: a quad through the fibre's
 axis, spanned by the axis and b = normalize(t x w), the direction across both the fibre and the
 light. Ribbons of one strand share their edges at the joints (b from the mean tangent there), so a
 strand has no gaps. A ray toward the light then meets a ribbon exactly where it would meet the
