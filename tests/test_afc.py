@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy import integrate
+from scipy import integrate, special
 
 from afhfit.shading import afc, geometry
 from afhfit.shading import dual_scattering as ds
@@ -181,14 +181,13 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
          lambda x: math.cos(x / 2) + float(c.glint_intensity) * math.exp(-0.5 * ((float(np.mean(c.glint_angle_range)) - abs(x)) / float(c.glint_width)) ** 2)),
     ]
     quad = lambda f, a, b: integrate.quad(f, a, b, limit=400, epsabs=1e-12)[0]
-    front_e, back_e, front_mass = [], [], []
+    front_e, back_e = [], []
     for color, intensity, shift, width, n_az in lobes:
         longi = brute_force_longitudinal(theta_i, shift, width)
         fm = quad(n_az, -math.pi, -math.pi / 2) + quad(n_az, math.pi / 2, math.pi)
         bm = quad(n_az, -math.pi / 2, math.pi / 2)
         front_e.append(intensity * longi * fm)
         back_e.append(intensity * longi * bm)
-        front_mass.append(fm)
     energy = sum(front_e) + sum(back_e)
     colors = np.array([lobe[0] for lobe in lobes])
     shifts = np.array([lobe[2] for lobe in lobes])
@@ -207,12 +206,23 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
     inv_cos2 = 1 / max(math.cos(theta_d) ** 2, COS2_THETA_D_FLOOR)
     T_f, sigma_f2, direct = a_f**n, n * beta_f2, min(max(0.0, 1.0 - n), 1.0)
     gauss = lambda x, v: np.exp(-0.5 * x**2 / v) / np.sqrt(2 * np.pi * v)
-    f_back_direct = 2 * A_b * gauss(theta_h - delta_b, sigma_b**2) * inv_cos2 / math.pi
-    f_back_scatter = 2 * A_b * gauss(theta_h - delta_b, sigma_b**2 + sigma_f2) * inv_cos2 / math.pi
+
+    def deon(a, b, v):  # d'Eon et al. 2011's lobe, exp(-sin a sin b / v) I0(x) / (2 v sinh(1/v)) in logs
+        x = np.cos(a) * np.cos(b) / v
+        return np.exp(-np.sin(a) * np.sin(b) / v + x - 1 / v + np.log(special.i0e(x) / (v * -np.expm1(-2 / v))))
+
+    # f_back returns A_b: a lobe of unit energy over theta_r around theta_h = delta_b, uniform in phi
+    f_back_direct = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * sigma_b**2) / (2 * math.pi)
+    f_back_scatter = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * (sigma_b**2 + sigma_f2)) / (2 * math.pi)
+    wrapped = lambda x: (x + math.pi) % (2 * math.pi) - math.pi
     f_scatter = 0.0
-    for (color, intensity, shift, width, _), fm in zip(lobes, front_mass):
+    for color, intensity, shift, width, n_az in lobes:
+        lo, hi = abs(phi) - math.pi / 2, abs(phi) + math.pi / 2
+        glint = float(np.mean(c.glint_angle_range))
+        peaks = [x for x in (0.0, glint, math.pi - 1e-9, math.pi + 1e-9, 2 * math.pi - glint) if lo < x < hi]  # thin lobes
+        window = integrate.quad(lambda x: n_az(wrapped(x)), lo, hi, points=peaks, limit=400, epsabs=1e-12)[0]  # pi N^G
         m_g = np.sqrt(2 * np.pi * width**2) * gauss(theta_h - shift, width**2 + sigma_f2)  # g' (*) g(sigma_f^2)
-        f_scatter = f_scatter + color * intensity * m_g * fm / math.pi
+        f_scatter = f_scatter + color * intensity * m_g * window / math.pi
     f_scatter = f_scatter * inv_cos2 / energy
     local = direct * 0.7 * f_back_direct
     scattered = T_f * (1.0 - direct) * 0.7 * (f_scatter + math.pi * 0.7 * f_back_scatter)

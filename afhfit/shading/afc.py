@@ -314,6 +314,35 @@ def azimuthal_masses(c: LobeControls, lobes) -> tuple[jnp.ndarray, jnp.ndarray]:
     return front, back
 
 
+def azimuthal_window_masses(c: LobeControls, lobes, abs_phi) -> jnp.ndarray:
+    """int N'_X over the azimuths within pi/2 of the outgoing azimuth |phi|, per lobe: (X, ...),
+    in closed form over ds.window_intervals (at |phi| = 0 and pi: the back and front masses of
+    azimuthal_masses). Per point, not tabulated: the window's edge crossing a razor-thin lobe is a
+    step that no table of azimuths interpolates. Glints at the middle of glint_angle_range."""
+    centres = abs_phi
+    zero = jnp.zeros_like(centres)
+
+    def cos_half(a, b):  # int cos(u/2) du
+        return 2.0 * (jnp.sin(0.5 * b) - jnp.sin(0.5 * a))
+
+    def over_window(mass):
+        return sum(mass(a, b) for a, b in ds.window_intervals(centres))
+
+    r = over_window(cos_half) if "r" in lobes else zero
+    if "tt" in lobes:  # g'(pi - u)
+        tt = over_window(lambda a, b: unit_height_gaussian_mass(math.pi - b, math.pi - a, c.tt_azimuthal_width))
+    else:
+        tt = zero
+    if "trt" in lobes:
+        trt = over_window(cos_half)
+        if "glints" in lobes:  # g'(G_angle - u)
+            g = glint_angle(c.glint_angle_range, 0.5)
+            trt = trt + c.glint_intensity * over_window(lambda a, b: unit_height_gaussian_mass(g - b, g - a, c.glint_width))
+    else:
+        trt = zero
+    return jnp.stack([r, tt, trt])
+
+
 class NormalisedLobes(eqx.Module):
     """f'_s^norm on the theta_i grid: Dual Scattering's inputs plus the normaliser itself."""
 
@@ -352,18 +381,18 @@ def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
     return NormalisedLobes(energies, inverse * scale)
 
 
-def forward_scattering(c: LobeControls, lobes, theta_h, inverse_cos2_theta_d, variance_f):
+def forward_scattering(c: LobeControls, lobes, theta_h, abs_phi, inverse_cos2_theta_d, variance_f):
     """f_s^scatter = sum_X M^G_X N^G_X / cos^2(theta_d), before normalisation and adjusts.
 
     M^G_X is M'_X convolved with the forward spread g(sigma_f^2): a unit-height lobe of variance
     beta_X^2 + sigma_f^2 scaled by beta_X / sqrt(beta_X^2 + sigma_f^2), so that spreading keeps
     the lobe's energy (the paper's pseudo code writes g' alone, which would brighten with n).
-    N^G_X = (2/pi) int_{pi/2}^{pi} N'_X dphi, the average over the front half.
+    N^G_X(phi) = (1/pi) int_{|phi' - phi| < pi/2} N'_X dphi' (azimuthal_window_masses; why:
+    ds.WINDOW_CENTRES).
     """
     shift, width, color, intensity = _lobe_shifts_and_widths(c)
-    front_mass, _ = azimuthal_masses(c, lobes)
-    n_g = front_mass / math.pi
-    weight = computed_apart(color * (intensity * n_g)[:, None])  # (X, 3): once, not per point
+    n_g = azimuthal_window_masses(c, lobes, abs_phi) / math.pi  # (X, ...)
+    weight = computed_apart(color * intensity[:, None])  # (X, 3): once, not per point
     total = 0.0
     for k, name in enumerate(LOBES):
         if name not in lobes:
@@ -371,7 +400,7 @@ def forward_scattering(c: LobeControls, lobes, theta_h, inverse_cos2_theta_d, va
         inverse_spread2 = 1.0 / (width[k] ** 2 + variance_f)  # (3, ...)
         offset = theta_h - shift[k]
         m_g = jnp.exp(-0.5 * offset**2 * inverse_spread2) * (width[k] * jnp.sqrt(inverse_spread2))
-        total = total + channels(weight[k], theta_h) * m_g
+        total = total + channels(weight[k], theta_h) * (n_g[k] * m_g)
     return total * inverse_cos2_theta_d
 
 
@@ -457,12 +486,12 @@ class AFCShader(ds.DualScatteringShader):
         back_adjust = channels(params.back_color * params.back_intensity, theta_h)
         back_centre = at.delta_b + params.back_shift
         back_variance = at.sigma_b2 + params.back_width**2
-        f_back_direct = back_adjust * ds.backscattering(theta_h, inverse_cos2_theta_d, at.A_b, back_centre, back_variance)
+        f_back_direct = back_adjust * ds.backscattering(geom.theta_i, geom.theta_r, at.A_b, back_centre, back_variance)
         f_back_scatter = back_adjust * ds.backscattering(
-            theta_h, inverse_cos2_theta_d, at.A_b, back_centre, back_variance + path.variance
+            geom.theta_i, geom.theta_r, at.A_b, back_centre, back_variance + path.variance
         )
         lobes = params.multiple_scattering_lobes
-        f_scatter = forward_scattering(lobes, self.multiple, theta_h, inverse_cos2_theta_d, path.variance)
+        f_scatter = forward_scattering(lobes, self.multiple, theta_h, jnp.abs(geom.phi), inverse_cos2_theta_d, path.variance)
         forward_adjust = channels(params.forward_color * params.forward_intensity, theta_h)
         f_scatter = forward_adjust * f_scatter * inverse_energy
         return ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.cos_theta_i)

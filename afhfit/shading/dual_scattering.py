@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .base import AbstractShader, ShadingGeometry, broadcast_geometry, computed_apart
-from .lobes import unit_area_gaussian
+from .lobes import deon_longitudinal, fold_inclination
 
 DENSITY_FRONT = 0.7  # d_f: hair density factor (human hair 0.6 to 0.8)
 DENSITY_BACK = 0.7  # d_b
@@ -44,6 +44,16 @@ WEIGHT_FLOOR = 1e-12  # energy fractions below this do not weight the averaged s
 DENOMINATOR_FLOOR = 1e-4  # floor of 1 - a_f^2: a lossless, purely forward-scattering fibre
 TABLE_SIZE = 91  # light inclinations theta_i in [-pi/2, pi/2], 2 degrees apart
 TABLE_THETA_I = jnp.linspace(-math.pi / 2, math.pi / 2, TABLE_SIZE)
+# The forward-scattered light reaching a point behind other fibres arrives from azimuths spread
+# within pi/2 of the light's (Zinke et al. 2008, 4.1), so a fibre sends toward an outgoing azimuth
+# phi what its N sends into the window of width pi around phi: N^G(phi) = (1/pi) int_{|phi'-phi|<pi/2} N.
+# Zinke et al. replace that by its value at phi = pi, the front half's mass, for every phi: twice
+# the energy over the circle, and the back light's transmission (TT) shown toward the light's side.
+# Measured on a sparse 300-fibre wig, the forward term then gave 1.7x Mitsuba's whole multiple
+# scattering under a light beside the camera. The research shader tabulates the window at these
+# outgoing azimuths (its h-averaged N is smooth in phi); the AFC shader's is in closed form per point.
+WINDOW_SIZE = 37  # outgoing azimuths |phi| in [0, pi], 5 degrees apart
+WINDOW_CENTRES = jnp.linspace(0.0, math.pi, WINDOW_SIZE)
 
 
 class LobeEnergies(eqx.Module):
@@ -54,6 +64,7 @@ class LobeEnergies(eqx.Module):
     absorbed: Float[Array, "T 3"]  # 1 - sum of both, computed without cancellation
     shift: Float[Array, "X"]  # alpha_X, radians, in theta_h
     variance: Float[Array, "X"]  # beta_X^2, radians^2
+    window: Float[Array, "T W X 3"] | None = None  # energy into |phi' - phi| < pi/2, phi = WINDOW_CENTRES
 
 
 class DualScatteringTable(eqx.Module):
@@ -120,6 +131,37 @@ def lookup(tables, theta_i):
     return jax.tree.map(interpolate, tables)
 
 
+def lookup_window(leaf, theta_i, abs_phi):
+    """A (T, W, *C) table, on TABLE_THETA_I x WINDOW_CENTRES, bilinearly interpolated at
+    (theta_i, |phi|) (shape S), channels first: (*C, *S). Four gathers from one flat table."""
+    position = (jnp.clip(theta_i, -math.pi / 2, math.pi / 2) + math.pi / 2) * ((TABLE_SIZE - 1) / math.pi)
+    row = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, TABLE_SIZE - 2)
+    t = position - row
+    position = jnp.clip(abs_phi, 0.0, math.pi) * ((WINDOW_SIZE - 1) / math.pi)
+    column = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, WINDOW_SIZE - 2)
+    u = position - column
+    flat = computed_apart(jnp.moveaxis(leaf.reshape((TABLE_SIZE * WINDOW_SIZE,) + leaf.shape[2:]), 0, -1))
+    at = lambda r, c: flat[..., r * WINDOW_SIZE + c]
+    return ((1 - t) * ((1 - u) * at(row, column) + u * at(row, column + 1))
+            + t * ((1 - u) * at(row + 1, column) + u * at(row + 1, column + 1)))
+
+
+def window_intervals(centre):
+    """The window of azimuths within pi/2 of an outgoing azimuth ``centre`` = |phi| in [0, pi], as three
+    intervals [a, b] of |phi'| in [0, pi] (empty ones have a = b), for a lobe that depends on |phi'|:
+
+        [0, max(pi/2 - c, 0)]      the part of the window across phi' = 0,
+        [max(c - pi/2, 0), min(c + pi/2, pi)],
+        [min(3 pi/2 - c, pi), pi]  the part across phi' = pi.
+
+    At c = 0 they cover the back half twice over |phi'|, at c = pi the front half: the window's
+    mass at the two ends is the back and front mass of the lobe."""
+    half = math.pi / 2
+    return ((jnp.zeros_like(centre), jnp.maximum(half - centre, 0.0)),
+            (jnp.maximum(centre - half, 0.0), jnp.minimum(centre + half, math.pi)),
+            (jnp.minimum(3 * half - centre, math.pi), jnp.full_like(centre, math.pi)))
+
+
 class PathToLight(eqx.Module):
     """What the hairs between a point and the light do to the light (Zinke et al. 2008, 4.1)."""
 
@@ -145,9 +187,22 @@ def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
     )
 
 
-def backscattering(theta_h, inverse_cos2_theta_d, A_b, delta_b, variance):
-    """f_back = 2 A_b g(theta_h - delta_b, variance) / (pi cos^2 theta_d) (Zinke et al. eq. 17)."""
-    return 2.0 * A_b * unit_area_gaussian(theta_h - delta_b, variance) * (inverse_cos2_theta_d / math.pi)
+def backscattering(theta_i, theta_r, A_b, delta_b, variance):
+    """f_back = A_b M(theta_i - 2 Delta_b, theta_r; 4 sigma^2) / (2 pi): the light the hair beneath
+    a point sends back, A_b of it, uniformly in azimuth around a longitudinal lobe of shift
+    Delta_b and variance sigma^2 in theta_h (Zinke et al. 2008, eq. 17, renormalised).
+
+    Zinke et al. write f_back = 2 A_b g(theta_h - Delta_b, sigma^2) / (pi cos^2 theta_d), a Gaussian
+    of unit area in theta_h. Over the directions it sends light to (cos theta_r dtheta_r dphi, the
+    measure in which the fibre function and the table energies A_b are energies) that returns
+    8 A_b at theta_i = 0 and 15 A_b at theta_i = 1 (dtheta_r = 2 dtheta_h, the factor 2, the full
+    circle of azimuths with 1/pi, and 1/cos^2 theta_d growing toward grazing). M is d'Eon et al.'s
+    lobe (lobes.deon_longitudinal), which integrates to exactly 1 over theta_r for every theta_i,
+    peaks at theta_h = Delta_b when its first argument is theta_i - 2 Delta_b (folded back past
+    a pole as the cuticle tilt is, lobes.fold_inclination), and has variance
+    4 sigma^2 in theta_i + theta_r = 2 theta_h. So f_back returns A_b, as its definition says.
+    """
+    return A_b * deon_longitudinal(fold_inclination(theta_i - 2.0 * delta_b), theta_r, 4.0 * variance) * (0.5 / math.pi)
 
 
 def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter, cos_theta_i):

@@ -11,6 +11,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.special import i0e
 
 SQRT2 = math.sqrt(2.0)
 
@@ -28,11 +29,6 @@ def inverse_cos2(theta_d):
 def unit_height_gaussian(x, width):
     """g'(width^2, x) = exp(-x^2 / (2 width^2)): peak 1 whatever the width (paper eq. 5)."""
     return jnp.exp(-0.5 * jnp.square(x / width))
-
-
-def unit_area_gaussian(x, variance):
-    """g(variance, x) = exp(-x^2 / (2 variance)) / sqrt(2 pi variance)."""
-    return jnp.exp(-0.5 * jnp.square(x) / variance) / jnp.sqrt(2.0 * jnp.pi * variance)
 
 
 def unit_height_gaussian_mass(lower, upper, width):
@@ -59,3 +55,22 @@ def integrate_around_lobe(integrand, centre, width, lower, upper):
     half = 0.5 * (b - a)
     x = (0.5 * (a + b))[..., None] + half[..., None] * jnp.asarray(_GL_NODES, dtype=jnp.result_type(half))
     return half * jnp.sum(integrand(x) * jnp.asarray(_GL_WEIGHTS, dtype=x.dtype), axis=-1)
+
+
+def fold_inclination(theta):
+    """An inclination moved past a pole, folded back into [-pi/2, pi/2] (pbrt's rotation of
+    sin theta with cos theta -> |cos theta|): pi - theta above pi/2, -pi - theta below -pi/2."""
+    return jnp.where(theta > math.pi / 2, math.pi - theta, jnp.where(theta < -math.pi / 2, -math.pi - theta, theta))
+
+
+def deon_longitudinal(theta_i, theta_r, v):
+    """M = exp(-sin theta_i sin theta_r / v) I0(cos theta_i cos theta_r / v) / (2 v sinh(1/v))
+    (d'Eon et al. 2011's longitudinal lobe; pbrt-v4 Mp), peaking on the cone theta_r = -theta_i.
+
+    Written as i0e(a) exp(-2 sin^2((theta_i + theta_r)/2) / v) / (v (1 - exp(-2/v))): the large
+    terms a - b - 1/v cancel analytically, so any v (0.0004 to 100) is stable in float32, and
+    int M cos(theta_r) dtheta_r = 1 exactly for every theta_i (and, M being symmetric, over theta_i).
+    """
+    a = jnp.maximum(jnp.cos(theta_i) * jnp.cos(theta_r), 0.0) / v
+    exponent = -2.0 * jnp.square(jnp.sin(0.5 * (theta_i + theta_r))) / v
+    return i0e(a) * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v))

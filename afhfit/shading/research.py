@@ -46,10 +46,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import i0e
 
 from . import dual_scattering as ds
 from .base import ShadingGeometry, broadcast_geometry
+from .lobes import deon_longitudinal as longitudinal  # M_p: d'Eon et al. 2011's lobe
+from .lobes import fold_inclination
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 
 LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: the lobe axis P
@@ -112,23 +113,9 @@ def logistic_scale(beta_n):
 
 
 def tilted_inclination(theta, k, alpha):
-    """theta' = theta + k alpha, folded back into [-pi/2, pi/2]: Mitsuba's (pbrt's) rotation
-    sin theta' = sin theta cos(k alpha) + cos theta sin(k alpha), cos theta' -> |cos theta'|."""
-    t = theta + k * alpha
-    return jnp.where(t > math.pi / 2, math.pi - t, jnp.where(t < -math.pi / 2, -math.pi - t, t))
-
-
-def longitudinal(theta_i, theta_r, v):
-    """M_p = exp(-sin theta_i sin theta_r / v) I0(cos theta_i cos theta_r / v) / (2 v sinh(1/v))
-    (d'Eon et al. 2011's longitudinal lobe; pbrt-v4 Mp).
-
-    Written as i0e(a) exp(-2 sin^2((theta_i + theta_r)/2) / v) / (v (1 - exp(-2/v))): the large
-    terms a - b - 1/v cancel analytically, so any v (0.0004 to 100) is stable in float32, and
-    int M_p cos(theta_r) dtheta_r = 1 exactly for every theta_i.
-    """
-    a = jnp.maximum(jnp.cos(theta_i) * jnp.cos(theta_r), 0.0) / v
-    exponent = -2.0 * jnp.square(jnp.sin(0.5 * (theta_i + theta_r))) / v
-    return i0e(a) * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v))
+    """theta' = theta + k alpha, folded back into [-pi/2, pi/2] (lobes.fold_inclination):
+    Mitsuba's (pbrt's) rotation sin theta' = sin theta cos(k alpha) + cos theta sin(k alpha)."""
+    return fold_inclination(theta + k * alpha)
 
 
 def lobe_longitudinals(theta_i, theta_r, alpha, variance):
@@ -312,24 +299,38 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
         absorbed=absorbed,
         shift=lobe_shifts(params.cuticle_tilt),
         variance=0.25 * longitudinal_variance(params.longitudinal_roughness),  # v_p is in theta_i + theta_r = 2 theta_h
+        window=window_energies(crossing, s) * present[:, None],
     )
 
 
-def forward_scattering(params: ResearchParams, front_energy, theta_i, theta_r, variance_f):
+def window_energies(crossing: FibreCrossing, s):
+    """E_p(theta, phi) = 1/2 int A_p(h) (mass of N_p within pi/2 of phi) dh on TABLE_THETA_I x
+    WINDOW_CENTRES, (T, W, P, 3): the closed-form CDF at the window's ends (the residual's mass is
+    1/2). At phi = pi it is the front energy, at phi = 0 the back energy."""
+    centres = ds.WINDOW_CENTRES.astype(crossing.exit_azimuth.dtype)[None, :, None, None]
+    exits = crossing.exit_azimuth[:, None]  # (T, 1, H, 3 lobes)
+    mass = periodic_cdf(centres + math.pi / 2 - exits, s) - periodic_cdf(centres - math.pi / 2 - exits, s)
+    mass = jnp.concatenate([mass, jnp.full(mass.shape[:-1] + (1,), 0.5, mass.dtype)], axis=-1)
+    return jnp.einsum("h,twhp,thpc->twpc", crossing.weight, mass, crossing.attenuation)
+
+
+def forward_scattering(params: ResearchParams, window_energy, theta_i, theta_r, variance_f):
     """f_s^scatter = sum_p M^G_p N^G_p (Zinke et al. 2008's global multiple scattering, with M_p
     for its Gaussians).
 
-    N^G_p = E_p,front(theta_i) / pi, the average of A_p N_p over the front half of azimuths;
+    N^G_p(phi) = E_p(theta_i, |phi|) / pi (window_energies), A_p N_p averaged over incoming
+    azimuths spread uniformly within pi/2 of the light's, Zinke et al.'s premise for the forward
+    scattered light, taken exactly (dual_scattering.WINDOW_CENTRES: why);
     M^G_p = M_p convolved with the forward spread sigma_f^2 (theta_h): the d'Eon lobe of variance
     v_p + 4 sigma_f^2 (its variance in theta_i + theta_r), which keeps integrating to 1.
-    Channels first: front_energy (P, 3, ...), variance_f (3, ...), the angles (...).
+    Channels first: window_energy (P, 3, ...), variance_f (3, ...), the angles (...).
     """
     per_lobe = (-1, 1) + (1,) * jnp.ndim(theta_i)  # (P, 1, ...) against (3, ...)
     variance = longitudinal_variance(params.longitudinal_roughness).reshape(per_lobe)
     spread = variance + 4.0 * variance_f  # (P, 3, ...)
     k = jnp.asarray(TILT_ROTATION, dtype=spread.dtype).reshape(per_lobe)
     m_g = longitudinal(tilted_inclination(theta_i, k, params.cuticle_tilt), theta_r, spread)
-    return jnp.sum(m_g * front_energy, axis=0) / math.pi
+    return jnp.sum(m_g * window_energy, axis=0) / math.pi
 
 
 # ---------------------------------------------------------------- the shader
@@ -378,12 +379,12 @@ class ResearchShader(ds.DualScatteringShader):
         """Plain Dual Scattering (Zinke et al. 2008) on S, per unit irradiance, times ``intensity``."""
         geom = broadcast_geometry(geom)
         energies, table = self.multiple_scattering_table(params) if table is None else table
-        at, front = ds.lookup((table, energies.front), geom.theta_i)  # front: (P, 3, ...)
+        at = ds.lookup(table, geom.theta_i)
+        window = ds.lookup_window(energies.window, geom.theta_i, jnp.abs(geom.phi))  # (P, 3, ...)
         path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
-        theta_h = 0.5 * (geom.theta_i + geom.theta_r)
-        f_back_direct = ds.backscattering(theta_h, geom.inverse_cos2_theta_d, at.A_b, at.delta_b, at.sigma_b2)
-        f_back_scatter = ds.backscattering(theta_h, geom.inverse_cos2_theta_d, at.A_b, at.delta_b, at.sigma_b2 + path.variance)
-        f_scatter = forward_scattering(params, front, geom.theta_i, geom.theta_r, path.variance)
+        f_back_direct = ds.backscattering(geom.theta_i, geom.theta_r, at.A_b, at.delta_b, at.sigma_b2)
+        f_back_scatter = ds.backscattering(geom.theta_i, geom.theta_r, at.A_b, at.delta_b, at.sigma_b2 + path.variance)
+        f_scatter = forward_scattering(params, window, geom.theta_i, geom.theta_r, path.variance)
         return params.intensity * ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.cos_theta_i)
 
 

@@ -1,0 +1,63 @@
+"""Dual Scattering's distribution functions return the energies their definitions give them."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import integrate
+
+from afhfit.io.presets import default_preset
+from afhfit.shading import afc, research
+from afhfit.shading import dual_scattering as ds
+
+
+@pytest.mark.parametrize("theta_i", [0.0, 0.7, -1.2, 1.5])
+@pytest.mark.parametrize("delta_b, variance", [(0.0, 0.002), (0.15, 0.05), (-0.3, 0.6), (0.05, 25.0)])
+def test_backscattering_returns_A_b(theta_i, delta_b, variance):
+    """int f_back cos(theta_r) dtheta_r dphi = A_b (uniform in phi), razor-thin to very spread."""
+    with jax.enable_x64(True):
+        f = lambda tr: float(ds.backscattering(jnp.float64(theta_i), jnp.float64(tr), 0.37, delta_b, variance))
+        peak = float(np.clip(2 * delta_b - theta_i, -math.pi / 2, math.pi / 2))
+        energy = integrate.quad(lambda tr: f(tr) * math.cos(tr), -math.pi / 2, math.pi / 2, points=[peak], limit=400)[0]
+    assert energy * 2 * math.pi == pytest.approx(0.37, rel=1e-6)
+
+
+def test_backscattering_peaks_at_its_shift():
+    with jax.enable_x64(True):
+        theta_r = jnp.linspace(-1.5, 1.5, 30001)
+        f = ds.backscattering(jnp.float64(0.4), theta_r, 1.0, 0.1, 0.003)
+        theta_h = 0.5 * (0.4 + theta_r[int(jnp.argmax(f))])
+    assert float(theta_h) == pytest.approx(0.1, abs=2e-3)
+
+
+@pytest.mark.parametrize("widths", [{}, dict(tt_azimuthal_width=0.5, glint_width=0.5, glint_intensity=2.0)],
+                         ids=["default", "razor-thin"])
+def test_afc_azimuthal_window_spreads_the_lobes_without_changing_their_energy(widths):
+    """N^G(phi) = window mass / pi: at phi = 0 and pi the back and front masses, and over the whole
+    circle the lobe's total mass (Zinke et al.'s constant front average gives twice the front)."""
+    values = {k: v for k, v in default_preset("afc").values.items() if not isinstance(v, dict)}
+    c = afc.params_from_values({**values, **widths}, "test").single
+    lobes = frozenset(afc.LOBES + ("glints",))
+    front, back = afc.azimuthal_masses(c, lobes)
+    with jax.enable_x64(True):
+        ends = afc.azimuthal_window_masses(c, lobes, jnp.asarray([0.0, math.pi]))
+        np.testing.assert_allclose(ends[:, 0], back, rtol=1e-6, atol=1e-8)  # float32 erf tails
+        np.testing.assert_allclose(ends[:, 1], front, rtol=1e-6, atol=1e-8)
+        for k in range(3):
+            window = lambda phi: float(afc.azimuthal_window_masses(c, lobes, jnp.float64(abs(phi)))[k]) / math.pi
+            total = integrate.quad(window, -math.pi, math.pi, points=[-1.6, -0.9, 0.0, 0.9, 1.6], limit=400)[0]
+            assert total == pytest.approx(float(front[k] + back[k]), rel=1e-5)
+
+
+def test_research_window_energies_conserve_and_meet_the_halves():
+    p = research.params_from_values({}, "test")
+    with jax.enable_x64(True):
+        energies = research.lobe_energies(research.ResearchParams(*(jnp.asarray(x, jnp.float64) for x in jax.tree.leaves(p))))
+    window = np.asarray(energies.window)  # (T, W, P, 3)
+    np.testing.assert_allclose(window[:, 0], energies.back, atol=1e-12)
+    np.testing.assert_allclose(window[:, -1], energies.front, atol=1e-12)
+    phi = np.asarray(ds.WINDOW_CENTRES)
+    total = 2 * np.trapezoid(window, phi, axis=1) / math.pi  # over the circle, both signs of phi
+    np.testing.assert_allclose(total, np.asarray(energies.front + energies.back), rtol=5e-3)
