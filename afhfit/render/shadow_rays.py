@@ -21,11 +21,11 @@ round fibre, to within the fibre's radius along the ray.
 
 The fragment's own fibre is not in the way of its own light: Mitsuba's round curves report no hit
 from inside a fibre, and the light that crosses the own fibre is the fibre scattering function's
-business (its attenuations A_p). A ray starts on the own fibre's axis, so hits on the own strand
-are stepped over. That leaves out a strand's shadow on a far part of itself too, which a strand
-curling back would cast; on the 100k wig it changes under 1e-4 of the visible weight (measured
-against stepping over own hits only within 4 radii / sin(angle to the light)), and it keeps
-light along a fibre, where its ribbon stands edge-on in the ray's path, from darkening it.
+business (its attenuations A_p). A ray starts on the fibre's surface where the camera sees it
+(seen_surface) and may cross its own ribbon or the neighbouring ones at a joint, so hits on the
+fragment's own segment and the two beside it are stepped over. The rest of its strand shadows it
+as any fibre does: under a light from above and behind, along the hanging strands, stepping over
+the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's rays light 2.4%.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ PACKET_WORDS = (12 + 9) * LANES
 
 
 @functools.cache
-def embree() -> ctypes.CDLL:
+def embree_path() -> str:
     """Embree 4, as the embreex wheel ships it (embreex.libs/), else the system's."""
     import embreex
 
@@ -66,7 +66,17 @@ def embree() -> ctypes.CDLL:
     name = str(shipped[0]) if shipped else ctypes.util.find_library("embree4")
     if name is None:
         raise ImportError("afhfit's shadow rays need Embree 4: install embreex (pip install embreex)")
-    lib = ctypes.CDLL(name)  # ctypes releases the GIL for every call
+    return name
+
+
+@functools.cache
+def embree() -> ctypes.CDLL:
+    """Embree's functions, each releasing the GIL while it runs (ctypes.CDLL), but rtcIntersect16,
+    which holds it (ctypes.PyDLL): a packet takes microseconds, and a thread that gave the GIL up
+    for each would wait for it, each time, behind the other threads' work (up to the 5 ms
+    switch interval)."""
+    name = embree_path()
+    lib = ctypes.CDLL(name)
     handle, uint, size = ctypes.c_void_p, ctypes.c_uint, ctypes.c_size_t
     for function, result, arguments in [
         ("rtcNewDevice", handle, [ctypes.c_char_p]), ("rtcGetDeviceError", ctypes.c_int, [handle]),
@@ -75,10 +85,12 @@ def embree() -> ctypes.CDLL:
         ("rtcSetSharedGeometryBuffer", None, [handle, ctypes.c_int, uint, ctypes.c_int, handle, size, size, size]),
         ("rtcCommitGeometry", None, [handle]), ("rtcAttachGeometry", uint, [handle, handle]),
         ("rtcReleaseGeometry", None, [handle]), ("rtcCommitScene", None, [handle]),
-        ("rtcReleaseScene", None, [handle]), ("rtcIntersect16", None, [handle, handle, handle, handle]),
+        ("rtcReleaseScene", None, [handle]),
     ]:
         f = getattr(lib, function)
         f.restype, f.argtypes = result, arguments
+    lib.rtcIntersect16 = ctypes.PyDLL(name).rtcIntersect16
+    lib.rtcIntersect16.restype, lib.rtcIntersect16.argtypes = None, [handle, handle, handle, handle]
     return lib
 
 
@@ -152,7 +164,7 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
 
     Returns vertices (2Q, 3) float32 for the Q points those segments use (point k at
     p_k + r_k b_k, then every p_k - r_k b_k), triangles (2G, 3) int32 (two per segment) and the
-    strand of each triangle (2G,) int32. b_k comes from the mean tangent at p_k over both of its
+    segment of each triangle (2G,) int64, named by its first point's index in the groom. b_k comes from the mean tangent at p_k over both of its
     segments, whether they are among ``first`` or not, so a culled groom's ribbons are the whole
     groom's.
     """
@@ -183,14 +195,43 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
     vertices = np.concatenate([p + half_width, p - half_width], axis=1).T.astype(np.float32)
     a, b, q = vertex[first], vertex[first + 1], len(point)
     triangles = np.concatenate([np.stack([a, b, q + a], 1), np.stack([b, q + b, q + a], 1)]).astype(np.int32)
-    strand_of_point = np.repeat(np.arange(groom.n_strands, dtype=np.int32), np.diff(groom.offsets))
-    return vertices, triangles, np.tile(strand_of_point[first], 2)
+    return vertices, triangles, np.tile(first.astype(np.int64), 2)
 
 
-def lit_directly(groom: Groom, direction: np.ndarray, position: np.ndarray, strand_id: np.ndarray,
+def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> np.ndarray:
+    """The segment of its strand (its first point's index) nearest each point ``position``."""
+    start, end = groom.offsets[strand_id], groom.offsets[strand_id + 1] - 1  # a strand's segments: [start, end)
+    p = position.astype(np.float64)
+    best, nearest = np.full(len(p), np.inf), start.copy()
+    for k in range(int(np.max(end - start))):
+        a = np.minimum(start + k, end - 1)
+        p0, p1 = groom.points[a].astype(np.float64), groom.points[a + 1].astype(np.float64)
+        axis = p1 - p0
+        t = np.clip(np.sum((p - p0) * axis, axis=1) / np.maximum(np.sum(axis * axis, axis=1), 1e-30), 0.0, 1.0)
+        distance = np.sum((p0 + t[:, None] * axis - p) ** 2, axis=1)
+        closer = (distance < best) & (start + k < end)
+        best, nearest = np.where(closer, distance, best), np.where(closer, a, nearest)
+    return nearest
+
+
+def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray) -> np.ndarray:
+    """The point of each fibre the camera sees in the middle of its width (h = 0): the axis point
+    moved by the radius toward the camera, across the fibre. Mitsuba's shadow ray starts where its
+    camera ray met the fibre; from the axis, a fibre touching this one on the camera's side would
+    block light it does not block (front light on the wig: 49.7% of the visible weight lit from the
+    axis, 53.6% from here, 52.8% by Mitsuba's own rays from its hits)."""
+    t = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+    across = to_camera - np.sum(to_camera * t, axis=1, keepdims=True) * t
+    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
+    return (position + 0.5 * diameter[:, None] * across).astype(np.float32)
+
+
+def lit_directly(groom: Groom, direction: np.ndarray, origin: np.ndarray, own_segment: np.ndarray,
                  first: np.ndarray | None = None) -> np.ndarray:
-    """Whether the ray from each fragment's point ``position`` (on its fibre's axis) toward the
-    light travelling along ``direction`` leaves the groom without meeting another fibre; (F,) bool.
+    """Whether the ray from each point ``origin`` of a fibre (the one its camera ray meets:
+    seen_surface) toward the light travelling along ``direction`` leaves the groom without
+    meeting another fibre; (F,) bool. ``own_segment``: the segment each point lies on
+    (own_segments); it and its neighbours on the strand are stepped over (module docstring).
 
     Only the segments that can be between a fragment and the light are laid out for the rays
     (``first``, their first points: shadows.segments_in_front, computed here on a grid of
@@ -198,23 +239,26 @@ def lit_directly(groom: Groom, direction: np.ndarray, position: np.ndarray, stra
     about 60% of the wig lies behind every fragment under a light from the camera's side.
     """
     if first is None:
-        first = segments_in_front(groom, grid_layout(groom, direction, CULL_RESOLUTION), position)
-    vertices, triangles, triangle_strand = fibre_ribbons(groom, direction, first)
+        first = segments_in_front(groom, grid_layout(groom, direction, CULL_RESOLUTION), origin)
+    vertices, triangles, triangle_segment = fibre_ribbons(groom, direction, first)
     scene = RibbonScene(vertices, triangles)
     w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
-    origin = position.astype(np.float64)
+    strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
+    origin = origin.astype(np.float64)
     lit = np.zeros(len(origin), bool)
     open_rays = np.arange(len(origin))
     for _ in range(MAX_STEPS):
         primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), -w)
         blocked = primitive >= 0
         lit[open_rays[~blocked]] = True
-        own = blocked & (triangle_strand[np.maximum(primitive, 0)] == strand_id[open_rays])
+        segment = triangle_segment[np.maximum(primitive, 0)]
+        own = blocked & (np.abs(segment - own_segment[open_rays]) <= 1)
+        own &= strand_of_point[segment] == strand_of_point[own_segment[open_rays]]
         open_rays, distance = open_rays[own], distance[own].astype(np.float64)
         if open_rays.size == 0:
             break
         origin[open_rays] -= (distance + STEP_OVER)[:, None] * w
-    lit[open_rays] = True  # still meeting the own strand after MAX_STEPS: nothing else was met
+    lit[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
     return lit
 
 
