@@ -38,7 +38,7 @@ from .cache import Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
-from .shadow_rays import hairs_in_the_way, lit_directly
+from .shadow_rays import hairs_in_the_way, lit_directly, own_segments, seen_surface
 from .shadows import build_grid, grid_layout, look_up_counts, segments_in_front, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -110,6 +110,11 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         if missing:
             g = loaded.groom()
 
+            # where the shadow rays start: the fibre's surface the camera sees, and its segment
+            seen = seen_surface(frags.position, frags.tangent, frags.diameter,
+                                direction_to_camera(scene.camera, frags.position))
+            segment = own_segments(g, frags.position, frags.strand_id)
+
             def counts_toward(j):
                 # one light-space layout and one culling serve the grid and the shadow rays
                 layout = grid_layout(g, lights[j].direction, settings.shadow_resolution)
@@ -117,7 +122,7 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
                 grid = built if built is not None else build_grid(g, layout, in_front)
                 count = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_directly(g, lights[j].direction, frags.position, frags.strand_id, in_front)
+                lit = lit_directly(g, lights[j].direction, seen, segment, in_front)
                 return hairs_in_the_way(lit, count)
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
