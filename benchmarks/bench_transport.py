@@ -1,0 +1,247 @@
+"""The validation ladder: afhfit's light transport against Mitsuba 3, part by part, light by light.
+
+With the material known (the Mitsuba ``hair`` parameters that made a reference set, as a research
+preset: CONTRACT.md says a research preset *is* those controls), afhfit must render what Mitsuba
+renders. Each rung isolates one part of the transport:
+
+- rung 0, the fibre function: afhfit's research single scattering against Mitsuba's ``hair`` eval
+  averaged over the fibre's width, on thousands of direction pairs (no image);
+- rung 1, isolated fibres: a sparse groom in which hardly any fibre shadows another, Mitsuba at
+  max_depth 2 (direct) and full depth: the fibre function on the film, its cos factors, coverage,
+  and a multiple scattering that stays as small as the path tracer's;
+- rung 2, direct light on each bundled groom (``reference_images/<set>/direct/``, max_depth 2):
+  shadowing;
+- rung 3, everything (the bundled full-depth references): multiple scattering.
+
+Per light: the mean ratio afhfit / Mitsuba over the hair pixels (sum of RGB over pixels of
+coverage >= 0.5 in both) and the appearance error (afhfit.fit.report.appearance_error: display
+RMSE of 4x4 block means at the reference's exposure). Rungs 1-3 also give afhfit's direct and
+multiple parts apart (its render passes), and each rung draws reference | afhfit | difference.
+
+    python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3]
+
+Prints the tables, writes benchmarks/results/transport.json and transport_rung<k>.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+import afhfit
+from afhfit.fit.report import appearance_error
+from afhfit.io.images import read_reference
+from afhfit.io.presets import Preset
+from afhfit.scene import scene_from_dict
+from afhfit.reference.fibre import research_controls
+from afhfit.shading.research import params_from_values
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).parent / "results"
+SETS = {"userstudy": "configs/userstudy.toml", "brown": "configs/brown.toml"}
+COVERED = 0.5
+TARGETS = {  # issue 10: (ratio range, appearance error at most)
+    "rung1_direct": ((0.97, 1.03), 0.02),
+    "rung1_whole": ((0.95, 1.05), None),
+    "rung2": ((0.95, 1.05), 0.03),
+    "rung3": ((0.9, 1.1), 0.04),
+}
+
+
+def research_preset(bsdf: dict) -> Preset:
+    """The research preset of a Mitsuba ``hair`` BSDF's parameters (CONTRACT.md: same meaning)."""
+    return Preset("research", params_from_values(research_controls(bsdf), "Mitsuba hair BSDF"))
+
+
+def fibre_function_rung(bsdf: dict, samples: int, seed: int = 0) -> dict:
+    """Rung 0: afhfit's S cos(theta_i) (the renderer's radiance per unit irradiance) against
+    Mitsuba's h-averaged ``hair`` eval, on random directions (a quarter within 0.27 rad of grazing),
+    where Mitsuba's value is at least 5% of the sample's largest."""
+    from afhfit.reference.fibre import fibre_function
+
+    rng = np.random.default_rng(seed)
+    theta = lambda: np.where(rng.uniform(size=samples) < 0.25, rng.choice([-1, 1], samples) * rng.uniform(1.3, 1.5707, samples),
+                             np.arcsin(rng.uniform(-1, 1, samples)))
+    theta_i, theta_r, phi = theta(), theta(), rng.uniform(-np.pi, np.pi, samples)
+    start = time.perf_counter()
+    theirs = fibre_function(bsdf, theta_i, theta_r, phi)
+    mitsuba_s = time.perf_counter() - start
+    start = time.perf_counter()
+    ours = np.asarray(afhfit.scattering(research_preset(bsdf), theta_i, theta_r, phi)) * np.cos(theta_i)[:, None]
+    afhfit_s = time.perf_counter() - start
+    matters = theirs >= 0.05 * theirs.max()
+    ratio = ours[matters] / theirs[matters]
+    return {"samples": samples, "compared": int(matters.sum()), "ratio_min": float(ratio.min()),
+            "ratio_median": float(np.median(ratio)), "ratio_max": float(ratio.max()),
+            "within_2_percent": float(np.mean(np.abs(ratio - 1) <= 0.02)), "mitsuba_s": mitsuba_s, "afhfit_s": afhfit_s}
+
+
+def compare(render_rgb: np.ndarray, reference_rgb: np.ndarray, mask: np.ndarray) -> dict:
+    """Mean ratio over the hair and the appearance error of one image against its reference."""
+    total = float(np.sum(reference_rgb[mask]))
+    ratio = float(np.sum(render_rgb[mask])) / total if total > 0 else float("nan")
+    return {"ratio": ratio, **appearance_error(render_rgb, reference_rgb, mask)}
+
+
+def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
+    """Rungs 2 and 3 on one bundled set: per light, direct against ``direct/`` and the whole image
+    against the full reference, with afhfit's multiple scattering against Mitsuba's full - direct."""
+    scene = afhfit.load_scene(scene_path)
+    folder = ROOT / "reference_images" / name
+    settings = json.loads((folder / "settings.json").read_text())
+    preset = research_preset(settings["bsdf"])
+    start = time.perf_counter()
+    passes = afhfit.render_passes(scene, preset)
+    seconds = time.perf_counter() - start
+    cam = scene.camera
+    rows, images = {}, {}
+    for light in scene.lights:
+        full, alpha = read_reference(light.reference, light, cam.width, cam.height)
+        direct, _ = read_reference(folder / "direct" / f"{light.name}.exr", light, cam.width, cam.height)
+        ours = passes[light.name]
+        mask = (alpha >= COVERED) & (ours["A"] >= COVERED)
+        whole = ours["direct"] + ours["multiple"]
+        rows[light.name] = {
+            "direct": compare(ours["direct"], direct, mask),
+            "whole": compare(whole, full, mask),
+            "multiple_ratio": compare(ours["multiple"], full - direct, mask)["ratio"],
+        }
+        images[light.name] = {"rung2": (direct, ours["direct"]), "rung3": (full, whole)}
+    return {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}, images
+
+
+def sparse_scene(strands: int, diameter: float, size: int):
+    """The default scene's camera and lights over a sparse wig: ``strands`` fibres of ``diameter``
+    that hardly touch (rung 1), at ``size`` x ``size`` pixels, without references."""
+    path = ROOT / SETS["userstudy"]
+    data = tomllib.loads(path.read_text())
+    data["groom"] = {"path": "procedural:wig", "strands": strands, "diameter": diameter}
+    data["camera"].update(width=size, height=size)
+    data["render"] = {"cache": False}
+    for light in data["light"]:
+        light.pop("reference", None)
+    return scene_from_dict(data, path)
+
+
+def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int, spp: int) -> tuple[dict, dict]:
+    """Rung 1: Mitsuba renders the sparse groom (max_depth 2 and full depth) beside afhfit's passes."""
+    from afhfit.groom import load_groom
+    from afhfit.reference import render_reference
+
+    scene = sparse_scene(strands, diameter, size)
+    groom = load_groom(scene.groom)
+    preset = research_preset(bsdf)
+    start = time.perf_counter()
+    passes = afhfit.render_passes(scene, preset)
+    seconds = time.perf_counter() - start
+    rows, images, mitsuba_s = {}, {}, 0.0
+    for light in scene.lights:
+        start = time.perf_counter()
+        direct, full = (render_reference(scene, groom, light, bsdf=bsdf, spp=spp, max_depth=depth) for depth in (2, 32))
+        mitsuba_s += time.perf_counter() - start
+        ours = passes[light.name]
+        mask = (full[..., 3] >= COVERED) & (ours["A"] >= COVERED)
+        whole = ours["direct"] + ours["multiple"]
+        rows[light.name] = {
+            "direct": compare(ours["direct"], direct[..., :3], mask),
+            "whole": compare(whole, full[..., :3], mask),
+            "multiple_ratio": compare(ours["multiple"], full[..., :3] - direct[..., :3], mask)["ratio"],
+            "mitsuba_multiple_share": float(np.sum((full - direct)[mask, :3]) / max(np.sum(full[mask, :3]), 1e-30)),
+        }
+        images[light.name] = {"rung1": (direct[..., :3], ours["direct"])}
+    info = {"strands": strands, "diameter": diameter, "size": size, "spp": spp, "mitsuba_s": mitsuba_s}
+    return {"lights": rows, "render_s": seconds, "groom": info, "preset": preset_values(preset)}, images
+
+
+def preset_values(preset: Preset) -> dict:
+    return {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in preset.values.items()}
+
+
+def within(value, bounds) -> bool:
+    return value is not None and bounds[0] <= value <= bounds[1]
+
+
+def print_set(name: str, result: dict) -> None:
+    print(f"\n{name}: afhfit / Mitsuba (research preset at the set's own hair parameters), render {result['render_s']:.1f} s")
+    print(f"{'light':12s} {'direct':>8s} {'app.err':>8s} {'whole':>8s} {'app.err':>8s} {'multiple':>9s}")
+    for light, row in result["lights"].items():
+        d, w = row["direct"], row["whole"]
+        print(f"{light:12s} {d['ratio']:8.3f} {d['appearance_rmse']:8.4f} {w['ratio']:8.3f} "
+              f"{w['appearance_rmse']:8.4f} {row['multiple_ratio']:9.3f}")
+
+
+def figure(images: dict, rung: str, path: Path) -> None:
+    """Per light a row: Mitsuba | afhfit | difference, at the reference's display exposure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from afhfit.fit.report import display, display_exposure
+
+    rows = [(f"{s}/{light}", *pair[rung]) for s, per_light in images.items() for light, pair in per_light.items()]
+    fig, axes = plt.subplots(len(rows), 3, figsize=(7.5, 2.5 * len(rows)), squeeze=False)
+    for (label, reference, ours), ax in zip(rows, axes):
+        exposure = display_exposure(reference, reference.max(axis=-1) > 0)
+        ax[0].imshow(display(reference, exposure))
+        ax[1].imshow(display(ours, exposure))
+        difference = (ours - reference).mean(axis=-1) * exposure
+        ax[2].imshow(difference, cmap="RdBu_r", vmin=-0.5, vmax=0.5)
+        ax[0].set_ylabel(label, fontsize=8)
+        for a in ax:
+            a.set_xticks([]), a.set_yticks([])
+    for a, title in zip(axes[0], ("Mitsuba", "afhfit", "afhfit - Mitsuba")):
+        a.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sets", default="userstudy,brown")
+    parser.add_argument("--rungs", default="0,1,2,3")
+    parser.add_argument("--fibre-samples", type=int, default=4000, help="rung 0: direction pairs")
+    parser.add_argument("--sparse-strands", type=int, default=300, help="rung 1: fibres of the sparse wig")
+    parser.add_argument("--sparse-diameter", type=float, default=0.02, help="rung 1: their diameter")
+    parser.add_argument("--sparse-size", type=int, default=128, help="rung 1: image size")
+    parser.add_argument("--sparse-spp", type=int, default=256, help="rung 1: Mitsuba samples per pixel")
+    args = parser.parse_args(argv)
+    rungs = {int(r) for r in args.rungs.split(",")}
+    RESULTS.mkdir(exist_ok=True)
+    results, images = {}, {}
+    if 0 in rungs:
+        for name in args.sets.split(","):
+            bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
+            row = results[f"fibre-{name}"] = fibre_function_rung(bsdf, args.fibre_samples)
+            print(f"\nrung 0, {name}: S cos(theta_i) / Mitsuba's h-averaged eval on {row['compared']} of "
+                  f"{row['samples']} directions: min {row['ratio_min']:.4f} median {row['ratio_median']:.4f} "
+                  f"max {row['ratio_max']:.4f}, {100 * row['within_2_percent']:.1f}% within 2% "
+                  f"(Mitsuba {row['mitsuba_s']:.1f} s, afhfit {row['afhfit_s']:.1f} s)")
+    if 1 in rungs:
+        for name in args.sets.split(","):
+            bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
+            key = f"sparse-{name}"
+            results[key], sparse_images = ladder_on_sparse_groom(bsdf, args.sparse_strands, args.sparse_diameter,
+                                                                 args.sparse_size, args.sparse_spp)
+            print_set(key, results[key])
+            images.setdefault("rung1", {})[key] = sparse_images
+        figure(images["rung1"], "rung1", RESULTS / "transport_rung1.png")
+    if rungs & {2, 3}:
+        for name in args.sets.split(","):
+            results[name], images.setdefault("bundled", {})[name] = ladder_on_set(name, ROOT / SETS[name])
+            print_set(name, results[name])
+        for rung in sorted(rungs & {2, 3}):
+            figure(images["bundled"], f"rung{rung}", RESULTS / f"transport_rung{rung}.png")
+    (RESULTS / "transport.json").write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
