@@ -46,12 +46,6 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 SETS = {"userstudy": "configs/userstudy.toml", "brown": "configs/brown.toml"}
 COVERED = 0.5
-TARGETS = {  # issue 10: (ratio range, appearance error at most)
-    "rung1_direct": ((0.97, 1.03), 0.02),
-    "rung1_whole": ((0.95, 1.05), None),
-    "rung2": ((0.95, 1.05), 0.03),
-    "rung3": ((0.9, 1.1), 0.04),
-}
 
 
 def research_preset(bsdf: dict) -> Preset:
@@ -161,10 +155,6 @@ def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int,
 
 def preset_values(preset: Preset) -> dict:
     return {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in preset.values.items()}
-
-
-def within(value, bounds) -> bool:
-    return value is not None and bounds[0] <= value <= bounds[1]
 
 
 def print_set(name: str, result: dict) -> None:
