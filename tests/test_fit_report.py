@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.fit.figures import convergence_figure
-from afhfit.fit.report import appearance_error, format_table, light_scores, summary
+from afhfit.fit.report import appearance_error, appearance_rmse, format_table, light_scores, summary
 
 
 def scene_images(seed=0, size=32):
@@ -83,3 +83,16 @@ def test_convergence_figure_draws_the_appearance_error():
     figure = convergence_figure(traces)
     appearance_axis = figure.axes[2]
     assert list(appearance_axis.lines[0].get_ydata()) == [0.08, 0.06]
+
+
+def test_the_traces_appearance_rmse_is_the_reports():
+    """report.appearance_rmse (what a fit records per heldout scoring, without SSIM) is the
+    appearance_rmse of appearance_error, on the same blocks and exposure."""
+    rng = np.random.default_rng(3)
+    reference = rng.uniform(0.0, 2.0, (32, 32, 3))
+    render = reference * rng.uniform(0.7, 1.3, (32, 32, 1))
+    mask = rng.uniform(size=(32, 32)) < 0.8
+    clipped = rng.uniform(size=(32, 32)) < 0.05
+    expected = appearance_error(render, reference, mask, clipped)["appearance_rmse"]
+    assert expected > 0.01
+    assert appearance_rmse(render, reference, mask, clipped) == expected

@@ -42,7 +42,7 @@ from .residuals import (
     sample_blocks,
     stage_weights,
 )
-from .report import appearance_error
+from .report import appearance_rmse
 from .settings import FitSettings
 
 def render_images(shader, params, prepared) -> jnp.ndarray:
@@ -89,14 +89,13 @@ class Problem:
 
     def split_errors(self, y, split: Split) -> dict:
         """Means over the split's lights of the relative RMSE (residuals.relative_rmse, "error")
-        and of the appearance error (report.appearance_error's 4x4 display RMSE, "appearance"),
+        and of the appearance error (report.appearance_rmse, the 4x4 display RMSE: "appearance"),
         on its mask; None where no light has a score."""
         images = split.photographed(self.render(y, split))
         lights = range(len(split.light_names))
         relative = [relative_rmse(images[k], split.references[k], split.mask[k]) for k in lights]
         clipped = [None if split.clipped is None else split.clipped[k] for k in lights]
-        appearance = [appearance_error(images[k], split.references[k], split.mask[k], clipped[k])["appearance_rmse"]
-                      for k in lights]
+        appearance = [appearance_rmse(images[k], split.references[k], split.mask[k], clipped[k]) for k in lights]
         return {"error": _mean(relative), "appearance": _mean(appearance)}
 
 

@@ -82,6 +82,27 @@ def windowed_ssim(reference: np.ndarray, render: np.ndarray, mask: np.ndarray) -
     return structural_similarity(box_reference, box_render, data_range=1.0, win_size=window, **channels)
 
 
+def displayed_blocks(render: np.ndarray, reference: np.ndarray, mask: np.ndarray, clipped: np.ndarray | None = None):
+    """(D(render), D(reference), the blocks that count) of :func:`appearance_error`."""
+    exposure = display_exposure(reference, mask)
+    coarse = [box_downsample(np.asarray(x, np.float64)[None], COARSE_FACTOR)[0] for x in (render, reference)]
+    shown_render, shown_reference = (display(x, exposure) for x in coarse)
+    return shown_render, shown_reference, coarse_mask(mask, COARSE_FACTOR, clipped)
+
+
+def appearance_rmse(render: np.ndarray, reference: np.ndarray, mask: np.ndarray,
+                    clipped: np.ndarray | None = None) -> float | None:
+    """:func:`appearance_error`'s display RMSE alone (no SSIM): what the fit's trace records
+    each time it scores the heldout lights."""
+    return _display_rmse(*displayed_blocks(render, reference, mask, clipped))
+
+
+def _display_rmse(shown_render, shown_reference, blocks) -> float | None:
+    if not blocks.any():
+        return None
+    return float(np.sqrt(np.mean((shown_render[blocks] - shown_reference[blocks]) ** 2)))
+
+
 def appearance_error(render: np.ndarray, reference: np.ndarray, mask: np.ndarray,
                      clipped: np.ndarray | None = None) -> dict:
     """The appearance error of a render against its reference, both (H, W, 3) linear RGB, on the
@@ -97,13 +118,10 @@ def appearance_error(render: np.ndarray, reference: np.ndarray, mask: np.ndarray
     scaling both by the same factor leaves the error unchanged, while a render that is too bright
     or too dark counts as such. Identical images give 0 and 1.
     """
-    exposure = display_exposure(reference, mask)
-    coarse = [box_downsample(np.asarray(x, np.float64)[None], COARSE_FACTOR)[0] for x in (render, reference)]
-    blocks = coarse_mask(mask, COARSE_FACTOR, clipped)
-    shown_render, shown_reference = (display(x, exposure) for x in coarse)
+    shown_render, shown_reference, blocks = displayed_blocks(render, reference, mask, clipped)
     if not blocks.any():
         return {"appearance_rmse": None, "appearance_ssim": None}
-    rmse = float(np.sqrt(np.mean((shown_render[blocks] - shown_reference[blocks]) ** 2)))
+    rmse = _display_rmse(shown_render, shown_reference, blocks)
     ssim = windowed_ssim(shown_reference @ REC709_LUMINANCE, shown_render @ REC709_LUMINANCE, blocks)
     return {"appearance_rmse": rmse, "appearance_ssim": _number(ssim)}
 
