@@ -181,13 +181,18 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
          lambda x: math.cos(x / 2) + float(c.glint_intensity) * math.exp(-0.5 * ((float(np.mean(c.glint_angle_range)) - abs(x)) / float(c.glint_width)) ** 2)),
     ]
     quad = lambda f, a, b: integrate.quad(f, a, b, limit=400, epsabs=1e-12)[0]
-    front_e, back_e = [], []
+    glint = float(np.mean(c.glint_angle_range))
+    peaks = [-math.pi + 1e-9, -glint, 0.0, glint, math.pi - 1e-9]
+    front_e, back_e, reversal_e = [], [], []
     for color, intensity, shift, width, n_az in lobes:
         longi = brute_force_longitudinal(theta_i, shift, width)
         fm = quad(n_az, -math.pi, -math.pi / 2) + quad(n_az, math.pi / 2, math.pi)
         bm = quad(n_az, -math.pi / 2, math.pi / 2)
+        # what turns diffuse light around: deflected by pi - |phi|, it goes back with probability 1 - |phi|/pi
+        rm = integrate.quad(lambda x: n_az(x) * (1 - abs(x) / math.pi), -math.pi, math.pi, points=peaks, limit=400, epsabs=1e-12)[0]
         front_e.append(intensity * longi * fm)
         back_e.append(intensity * longi * bm)
+        reversal_e.append(intensity * longi * rm)
     energy = sum(front_e) + sum(back_e)
     colors = np.array([lobe[0] for lobe in lobes])
     shifts = np.array([lobe[2] for lobe in lobes])
@@ -198,9 +203,17 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
     alpha_f, alpha_b = (wf * shifts[:, None]).sum(0) / a_f, (wb * shifts[:, None]).sum(0) / a_b
     beta_f2, beta_b2 = (wf * variances[:, None]).sum(0) / a_f, (wb * variances[:, None]).sum(0) / a_b
     d = 1 - a_f**2
-    A_b = a_b * a_f**2 / d + a_b**3 * a_f**2 / d**3
+    # A_b: through the first fibre (a_f), back from the semi-infinite volume beneath for diffuse
+    # light (R by the layer recursion R = r + t^2 R / (1 - r R), iterated), out through the first
+    # fibre's layer with its reflections in between
+    r = (np.array(reversal_e)[:, None] * colors / energy).sum(0)
+    t = a_f + a_b - r
+    R = np.zeros(3)
+    for _ in range(5000):
+        R = r + t**2 * R / (1 - r * R)
+    A_b = a_f * R * t / (1 - r * R)
     delta_b = alpha_b * (1 - 2 * a_b**2 / d**2) + alpha_f * (2 * d**2 + 4 * a_f**2 * a_b**2) / d**3
-    sigma_b = (1 + 0.7 * a_f**2) * (a_b * np.sqrt(2 * beta_f2 + beta_b2) + a_b**3 * np.sqrt(2 * beta_f2 + 3 * beta_b2)) / (a_b + a_b**3)
+    sigma_b = (1 + 1.0 * a_f**2) * (a_b * np.sqrt(2 * beta_f2 + beta_b2) + a_b**3 * np.sqrt(2 * beta_f2 + 3 * beta_b2)) / (a_b + a_b**3)
 
     theta_h, theta_d = 0.5 * (theta_i + theta_r), 0.5 * (theta_r - theta_i)
     inv_cos2 = 1 / max(math.cos(theta_d) ** 2, COS2_THETA_D_FLOOR)
@@ -211,21 +224,21 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
         x = np.cos(a) * np.cos(b) / v
         return np.exp(-np.sin(a) * np.sin(b) / v + x - 1 / v + np.log(special.i0e(x) / (v * -np.expm1(-2 / v))))
 
-    # f_back returns A_b: a lobe of unit energy over theta_r around theta_h = delta_b, uniform in phi
-    f_back_direct = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * sigma_b**2) / (2 * math.pi)
-    f_back_scatter = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * (sigma_b**2 + sigma_f2)) / (2 * math.pi)
+    # f_back returns A_b: a lobe of unit energy over theta_r around theta_h = delta_b, toward the light in phi (1 + cos phi)
+    # (f_back_direct at n = 0 and f_back_scatter behind n >= 1 fibres: one lobe, spread by n beta_f^2)
+    f_back = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * (sigma_b**2 + sigma_f2)) * (1 + math.cos(phi)) / (2 * math.pi)
     wrapped = lambda x: (x + math.pi) % (2 * math.pi) - math.pi
     f_scatter = 0.0
     for color, intensity, shift, width, n_az in lobes:
         lo, hi = abs(phi) - math.pi / 2, abs(phi) + math.pi / 2
-        glint = float(np.mean(c.glint_angle_range))
         peaks = [x for x in (0.0, glint, math.pi - 1e-9, math.pi + 1e-9, 2 * math.pi - glint) if lo < x < hi]  # thin lobes
         window = integrate.quad(lambda x: n_az(wrapped(x)), lo, hi, points=peaks, limit=400, epsabs=1e-12)[0]  # pi N^G
         m_g = np.sqrt(2 * np.pi * width**2) * gauss(theta_h - shift, width**2 + sigma_f2)  # g' (*) g(sigma_f^2)
         f_scatter = f_scatter + color * intensity * m_g * window / math.pi
     f_scatter = f_scatter * inv_cos2 / energy
-    local = direct * 0.7 * f_back_direct
-    scattered = T_f * (1.0 - direct) * 0.7 * (f_scatter + math.pi * 0.7 * f_back_scatter)
+    d_f = d_b = 1.0  # the density factors (dual_scattering.DENSITY_FRONT: measured)
+    local = direct * d_b * f_back
+    scattered = T_f * (1.0 - direct) * d_f * (f_scatter + math.pi * d_b * f_back)
     return (local + scattered) * math.cos(theta_i)
 
 

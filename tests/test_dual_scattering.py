@@ -16,18 +16,21 @@ from afhfit.shading import dual_scattering as ds
 @pytest.mark.parametrize("theta_i", [0.0, 0.7, -1.2, 1.5])
 @pytest.mark.parametrize("delta_b, variance", [(0.0, 0.002), (0.15, 0.05), (-0.3, 0.6), (0.05, 25.0)])
 def test_backscattering_returns_A_b(theta_i, delta_b, variance):
-    """int f_back cos(theta_r) dtheta_r dphi = A_b (uniform in phi), razor-thin to very spread."""
+    """int f_back cos(theta_r) dtheta_r dphi = A_b, razor-thin to very spread: a longitudinal lobe of
+    unit energy times the cardioid (1 + cos phi) / 2 pi, none of it straight through (phi = pi)."""
     with jax.enable_x64(True):
-        f = lambda tr: float(ds.backscattering(jnp.float64(theta_i), jnp.float64(tr), 0.37, delta_b, variance))
+        f = lambda tr, cos_half_phi=1.0: float(ds.backscattering(jnp.float64(theta_i), jnp.float64(tr), jnp.float64(cos_half_phi), 0.37, delta_b, variance))
         peak = float(np.clip(2 * delta_b - theta_i, -math.pi / 2, math.pi / 2))
-        energy = integrate.quad(lambda tr: f(tr) * math.cos(tr), -math.pi / 2, math.pi / 2, points=[peak], limit=400)[0]
-    assert energy * 2 * math.pi == pytest.approx(0.37, rel=1e-6)
+        longitudinal = integrate.quad(lambda tr: f(tr) * math.cos(tr), -math.pi / 2, math.pi / 2, points=[peak], limit=400)[0]
+        azimuthal = integrate.quad(lambda phi: f(peak, math.cos(phi / 2)) / f(peak), -math.pi, math.pi)[0]
+        assert f(peak, math.cos(math.pi / 2)) == pytest.approx(0.0, abs=1e-20)
+    assert longitudinal * azimuthal == pytest.approx(0.37, rel=1e-6)
 
 
 def test_backscattering_peaks_at_its_shift():
     with jax.enable_x64(True):
         theta_r = jnp.linspace(-1.5, 1.5, 30001)
-        f = ds.backscattering(jnp.float64(0.4), theta_r, 1.0, 0.1, 0.003)
+        f = ds.backscattering(jnp.float64(0.4), theta_r, 1.0, 1.0, 0.1, 0.003)
         theta_h = 0.5 * (0.4 + theta_r[int(jnp.argmax(f))])
     assert float(theta_h) == pytest.approx(0.1, abs=2e-3)
 
@@ -42,11 +45,11 @@ def test_afc_azimuthal_window_spreads_the_lobes_without_changing_their_energy(wi
     lobes = frozenset(afc.LOBES + ("glints",))
     front, back = afc.azimuthal_masses(c, lobes)
     with jax.enable_x64(True):
-        ends = afc.azimuthal_window_masses(c, lobes, jnp.asarray([0.0, math.pi]))
+        ends = afc.azimuthal_window_masses(c, lobes, jnp.asarray([0.0, math.pi]), jnp.asarray([1.0, 0.0]))
         np.testing.assert_allclose(ends[:, 0], back, rtol=1e-6, atol=1e-8)  # float32 erf tails
         np.testing.assert_allclose(ends[:, 1], front, rtol=1e-6, atol=1e-8)
         for k in range(3):
-            window = lambda phi: float(afc.azimuthal_window_masses(c, lobes, jnp.float64(abs(phi)))[k]) / math.pi
+            window = lambda phi: float(afc.azimuthal_window_masses(c, lobes, jnp.float64(abs(phi)), jnp.float64(math.cos(phi / 2)))[k]) / math.pi
             total = integrate.quad(window, -math.pi, math.pi, points=[-1.6, -0.9, 0.0, 0.9, 1.6], limit=400)[0]
             assert total == pytest.approx(float(front[k] + back[k]), rel=1e-5)
 

@@ -63,7 +63,7 @@ def test_longitudinal_term_is_de_eons_and_reciprocal():
         with jax.enable_x64(True):
             ours = np.asarray(research.longitudinal(jnp.asarray(ti), jnp.asarray(tr), jnp.float64(v)))
             swapped = np.asarray(research.longitudinal(jnp.asarray(tr), jnp.asarray(ti), jnp.float64(v)))
-        np.testing.assert_allclose(ours, direct, rtol=1e-10)
+        np.testing.assert_allclose(ours, direct, rtol=1e-6)  # lobes.bessel_i0e: Abramowitz and Stegun, 5e-7
         np.testing.assert_allclose(swapped, ours, rtol=1e-12)
 
 
@@ -177,7 +177,7 @@ def test_single_scattering_is_pbrts_hair_function_averaged_over_h():
             ours = np.asarray(single(shader, in_float64(stored), geometry64(ti, tr, ph)))
         reference = reference_scattering(ti, tr, ph, float(c["ior"]), c["absorption"], float(c["cuticle_tilt"]) * DEG,
                                          float(c["longitudinal_roughness"]), float(c["azimuthal_roughness"]))
-        np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(ours, reference, rtol=1e-6, atol=1e-14)  # lobes.bessel_i0e: 5e-7
 
 
 # ---------------------------------------------------------------- energy: the white furnace
@@ -336,7 +336,7 @@ def test_multiple_scattering_vanishes_for_a_lit_point_only_locally():
     g = geometry(0.3, -0.1, 2.0, 0.0)
     energies, table = table_of(shader, p)
     at = ds.lookup(table, g.theta_i)
-    f_back = ds.backscattering(jnp.asarray(0.3), jnp.asarray(-0.1), at.A_b, at.delta_b, at.sigma_b2)
+    f_back = ds.backscattering(jnp.asarray(0.3), jnp.asarray(-0.1), g.cos_half_phi, at.A_b, at.delta_b, at.sigma_b2)
     np.testing.assert_allclose(multiple(shader, p, g), ds.DENSITY_BACK * f_back * math.cos(0.3), rtol=1e-5)
 
 

@@ -314,30 +314,68 @@ def azimuthal_masses(c: LobeControls, lobes) -> tuple[jnp.ndarray, jnp.ndarray]:
     return front, back
 
 
-def azimuthal_window_masses(c: LobeControls, lobes, abs_phi) -> jnp.ndarray:
-    """int N'_X over the azimuths within pi/2 of the outgoing azimuth |phi|, per lobe: (X, ...),
-    in closed form over ds.window_intervals (at |phi| = 0 and pi: the back and front masses of
-    azimuthal_masses). Per point, not tabulated: the window's edge crossing a razor-thin lobe is a
-    step that no table of azimuths interpolates. Glints at the middle of glint_angle_range."""
-    centres = abs_phi
-    zero = jnp.zeros_like(centres)
-
-    def cos_half(a, b):  # int cos(u/2) du
-        return 2.0 * (jnp.sin(0.5 * b) - jnp.sin(0.5 * a))
-
-    def over_window(mass):
-        return sum(mass(a, b) for a, b in ds.window_intervals(centres))
-
-    r = over_window(cos_half) if "r" in lobes else zero
-    if "tt" in lobes:  # g'(pi - u)
-        tt = over_window(lambda a, b: unit_height_gaussian_mass(math.pi - b, math.pi - a, c.tt_azimuthal_width))
+def azimuthal_reversal_masses(c: LobeControls, lobes) -> jnp.ndarray:
+    """int N'_X (1 - |phi| / pi) dphi per lobe (closed form): what of it turns diffuse light around
+    (dual_scattering.semi_infinite_reflectance). cos(phi/2): 8 / pi; the TT Gaussian g'(pi - |phi|):
+    (2 / pi) w^2 (1 - e^{-pi^2 / 2 w^2}); glints g'(G - |phi|), in x = G - |phi|:
+    2 ((1 - G/pi) mass(G - pi, G) + (w^2 / pi) (g'(G - pi) - g'(G)))."""
+    zero = jnp.zeros(())
+    cos_half = 8.0 / math.pi
+    r = jnp.asarray(cos_half) if "r" in lobes else zero
+    if "tt" in lobes:
+        w2 = c.tt_azimuthal_width**2
+        tt = (2.0 / math.pi) * w2 * -jnp.expm1(-0.5 * math.pi**2 / w2)
     else:
         tt = zero
     if "trt" in lobes:
-        trt = over_window(cos_half)
-        if "glints" in lobes:  # g'(G_angle - u)
-            g = glint_angle(c.glint_angle_range, 0.5)
-            trt = trt + c.glint_intensity * over_window(lambda a, b: unit_height_gaussian_mass(g - b, g - a, c.glint_width))
+        trt = jnp.asarray(cos_half)
+        if "glints" in lobes:
+            g, w = glint_angle(c.glint_angle_range, 0.5), c.glint_width
+            height = lambda x: jnp.exp(-0.5 * (x / w) ** 2)
+            glints = (1.0 - g / math.pi) * unit_height_gaussian_mass(g - math.pi, g, w) + (w**2 / math.pi) * (height(g - math.pi) - height(g))
+            trt = trt + 2.0 * c.glint_intensity * glints
+    else:
+        trt = zero
+    return jnp.stack([r, tt, trt])
+
+
+def window_mass(one_sided, total_one_sided, abs_phi):
+    """The mass of a lobe that depends on |phi'| within pi/2 of the outgoing azimuth c = |phi|,
+    from its one-sided mass G(x) = int_0^x N du (``one_sided``, with G(pi) = ``total_one_sided``).
+
+    The window [c - pi/2, c + pi/2] covers |phi'| < c + pi/2 and |phi'| < pi/2 - c for c < pi/2,
+    and c - pi/2 < |phi'| < pi, 3 pi/2 - c < |phi'| < pi (past pi, on the other side) beyond. With
+    d = |c - pi/2| both read S = G(d) + G(pi - d): the mass is S, or 2 G(pi) - S past pi/2."""
+    d = jnp.abs(abs_phi - 0.5 * math.pi)
+    both = one_sided(d) + one_sided(math.pi - d)
+    return jnp.where(abs_phi < 0.5 * math.pi, both, 2.0 * total_one_sided - both)
+
+
+def azimuthal_window_masses(c: LobeControls, lobes, abs_phi, cos_half_phi) -> jnp.ndarray:
+    """int N'_X over the azimuths within pi/2 of the outgoing azimuth |phi|, per lobe: (X, ...),
+    in closed form (window_mass; at |phi| = 0 and pi: the back and front masses of
+    azimuthal_masses). Per point, not tabulated: the window's edge crossing a razor-thin lobe is a
+    step that no table of azimuths interpolates. Glints at the middle of glint_angle_range.
+
+    cos(u/2) (R, TRT): 2 sqrt 2 cos(c/2) for c < pi/2, 4 - 2 sqrt 2 sin(c/2) beyond, from the
+    geometry's cos(|phi|/2) without trigonometry; the Gaussians need two erfs each."""
+    zero = jnp.zeros_like(abs_phi)
+    sin_half_phi = jnp.sqrt(jnp.maximum(1.0 - jnp.square(cos_half_phi), 0.0))
+    cos_half = jnp.where(abs_phi < 0.5 * math.pi, 2.0 * SQRT2 * cos_half_phi, 4.0 - 2.0 * SQRT2 * sin_half_phi)
+    r = cos_half if "r" in lobes else zero
+    if "tt" in lobes:  # g'(pi - u): G(x) = mass over [pi - x, pi]
+        w = c.tt_azimuthal_width
+        tt = window_mass(lambda x: unit_height_gaussian_mass(math.pi - x, math.pi, w),
+                         unit_height_gaussian_mass(0.0, math.pi, w), abs_phi)
+    else:
+        tt = zero
+    if "trt" in lobes:
+        trt = cos_half
+        if "glints" in lobes:  # g'(G_angle - u): G(x) = mass over [G_angle - x, G_angle]
+            g, w = glint_angle(c.glint_angle_range, 0.5), c.glint_width
+            glints = window_mass(lambda x: unit_height_gaussian_mass(g - x, g, w),
+                                 unit_height_gaussian_mass(g - math.pi, g, w), abs_phi)
+            trt = trt + c.glint_intensity * glints
     else:
         trt = zero
     return jnp.stack([r, tt, trt])
@@ -366,6 +404,7 @@ def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
     energy_theta = longitudinal_energy(ds.TABLE_THETA_I[:, None], shift, width)  # (T, X)
     white_front = energy_theta * (relative * front_mass)
     white_back = energy_theta * (relative * back_mass)
+    white_reversal = energy_theta * (relative * azimuthal_reversal_masses(c, lobes))
     total = jnp.sum(white_front + white_back, axis=1)  # (T,)
     has_energy = total > ENERGY_FLOOR
     inverse = jnp.where(has_energy, 1.0 / jnp.where(has_energy, total, 1.0), 0.0)
@@ -375,13 +414,14 @@ def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
         front=w_front * color,
         back=w_back * color,
         absorbed=jnp.sum((w_front + w_back) * (1.0 - color), axis=1),
+        reversal=(white_reversal * inverse[:, None])[..., None] * color,
         shift=shift,
         variance=width**2,
     )
     return NormalisedLobes(energies, inverse * scale)
 
 
-def forward_scattering(c: LobeControls, lobes, theta_h, abs_phi, inverse_cos2_theta_d, variance_f):
+def forward_scattering(c: LobeControls, lobes, theta_h, abs_phi, cos_half_phi, inverse_cos2_theta_d, variance_f):
     """f_s^scatter = sum_X M^G_X N^G_X / cos^2(theta_d), before normalisation and adjusts.
 
     M^G_X is M'_X convolved with the forward spread g(sigma_f^2): a unit-height lobe of variance
@@ -391,7 +431,7 @@ def forward_scattering(c: LobeControls, lobes, theta_h, abs_phi, inverse_cos2_th
     ds.WINDOW_CENTRES).
     """
     shift, width, color, intensity = _lobe_shifts_and_widths(c)
-    n_g = azimuthal_window_masses(c, lobes, abs_phi) / math.pi  # (X, ...)
+    n_g = azimuthal_window_masses(c, lobes, abs_phi, cos_half_phi) / math.pi  # (X, ...)
     weight = computed_apart(color * intensity[:, None])  # (X, 3): once, not per point
     total = 0.0
     for k, name in enumerate(LOBES):
@@ -485,16 +525,13 @@ class AFCShader(ds.DualScatteringShader):
 
         back_adjust = channels(params.back_color * params.back_intensity, theta_h)
         back_centre = at.delta_b + params.back_shift
-        back_variance = at.sigma_b2 + params.back_width**2
-        f_back_direct = back_adjust * ds.backscattering(geom.theta_i, geom.theta_r, at.A_b, back_centre, back_variance)
-        f_back_scatter = back_adjust * ds.backscattering(
-            geom.theta_i, geom.theta_r, at.A_b, back_centre, back_variance + path.variance
-        )
+        back_variance = at.sigma_b2 + params.back_width**2 + path.variance
+        f_back = back_adjust * ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, at.A_b, back_centre, back_variance)
         lobes = params.multiple_scattering_lobes
-        f_scatter = forward_scattering(lobes, self.multiple, theta_h, jnp.abs(geom.phi), inverse_cos2_theta_d, path.variance)
+        f_scatter = forward_scattering(lobes, self.multiple, theta_h, jnp.abs(geom.phi), geom.cos_half_phi, inverse_cos2_theta_d, path.variance)
         forward_adjust = channels(params.forward_color * params.forward_intensity, theta_h)
         f_scatter = forward_adjust * f_scatter * inverse_energy
-        return ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.cos_theta_i)
+        return ds.combine_multiple(path, f_back, f_scatter, geom.cos_theta_i)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))

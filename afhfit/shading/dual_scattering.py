@@ -22,7 +22,14 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
   sigma_b = (1 + d_b a_f^2) (a_b s1 + a_b^3 s3) / (a_b + a_b^3); the published denominator
   a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
 - (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
-  the shader (no cancellation as absorption goes to zero) and floored at DENOMINATOR_FLOOR.
+  the shader (no cancellation as absorption goes to zero) and floored at DENOMINATOR_FLOOR;
+- the backscattering attenuation A_b is not Zinke et al.'s A_1 + A_3 but the light a semi-infinite
+  volume of fibres returns past the point in a two-stream model whose turning-around fraction is
+  that of *diffuse* light (semi_infinite_reflectance, why there). Zinke et al.'s series is the
+  same model with the turning-around fraction of the light's own direction, a_b: light that a
+  fibre sends sideways into the front half never comes back in it, and on the bundled blond wig
+  under a light beside the camera its local backscattering was 1/8 of Mitsuba's multiple
+  scattering.
 """
 
 from __future__ import annotations
@@ -38,10 +45,17 @@ from jaxtyping import Array, Float
 from .base import AbstractShader, ShadingGeometry, broadcast_geometry, computed_apart
 from .lobes import deon_longitudinal, fold_inclination
 
-DENSITY_FRONT = 0.7  # d_f: hair density factor (human hair 0.6 to 0.8)
-DENSITY_BACK = 0.7  # d_b
+# d_f, d_b: Zinke et al.'s hair density factors (0.7 for human hair, from their path tracer), which
+# make up for a volume that is not everywhere as dense as the model's stack of fibres. Here the
+# counts n come from rays against the real fibres and A_b from the whole volume beneath
+# (backscattering_attenuation); measured against Mitsuba on both bundled wigs (research shader at
+# the references' material, benchmarks/bench_transport.py), 0.7 left the multiple scattering at
+# 0.26-0.58x Mitsuba's for every light, 1 at 0.41-1.16x: they stay in the formulas, at 1.
+DENSITY_FRONT = 1.0
+DENSITY_BACK = 1.0
 WEIGHT_FLOOR = 1e-12  # energy fractions below this do not weight the averaged shifts and widths
 DENOMINATOR_FLOOR = 1e-4  # floor of 1 - a_f^2: a lossless, purely forward-scattering fibre
+ABSORPTION_FLOOR = 1e-6  # a lossless volume returns all light with an infinite slope in the absorption
 TABLE_SIZE = 91  # light inclinations theta_i in [-pi/2, pi/2], 2 degrees apart
 TABLE_THETA_I = jnp.linspace(-math.pi / 2, math.pi / 2, TABLE_SIZE)
 # The forward-scattered light reaching a point behind other fibres arrives from azimuths spread
@@ -64,6 +78,7 @@ class LobeEnergies(eqx.Module):
     absorbed: Float[Array, "T 3"]  # 1 - sum of both, computed without cancellation
     shift: Float[Array, "X"]  # alpha_X, radians, in theta_h
     variance: Float[Array, "X"]  # beta_X^2, radians^2
+    reversal: Float[Array, "T X 3"]  # int E(phi) (1 - |phi|/pi) dphi: what turns diffuse light around
     window: Float[Array, "T W X 3"] | None = None  # energy into |phi' - phi| < pi/2, phi = WINDOW_CENTRES
 
 
@@ -102,15 +117,50 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
     one_minus_a_f = a_b + energies.absorbed
     d = jnp.maximum(one_minus_a_f * (1.0 + a_f), DENOMINATOR_FLOOR)  # 1 - a_f^2
     a_f2, a_b2 = a_f**2, a_b**2
-    A_1 = a_b * a_f2 / d
-    A_3 = a_b * a_b2 * a_f2 / d**3
-    A_b = A_1 + A_3
+    A_b = backscattering_attenuation(a_f, a_b, jnp.sum(energies.reversal, axis=1), energies.absorbed)
     delta_b = alpha_b * (1.0 - 2.0 * a_b2 / d**2) + alpha_f * (2.0 * d**2 + 4.0 * a_f2 * a_b2) / d**3
     delta_b = jnp.clip(delta_b, -math.pi / 2, math.pi / 2)  # a longitudinal angle, whatever d is
     spread_1 = jnp.sqrt(2.0 * beta_f2 + beta_b2)
     spread_3 = jnp.sqrt(2.0 * beta_f2 + 3.0 * beta_b2)
     sigma_b = (1.0 + DENSITY_BACK * a_f2) * (spread_1 + a_b2 * spread_3) / (1.0 + a_b2)  # a_b cancelled
     return DualScatteringTable(a_f, a_b, beta_f2, A_b, delta_b, sigma_b**2)
+
+
+def semi_infinite_reflectance(r, t, absorbed):
+    """R, the share of diffuse light a semi-infinite stack of fibres sends back, each fibre turning
+    r of the light around, passing t on and absorbing 1 - r - t (a two-stream model: R = r + t^2 R /
+    (1 - r R), layer on layer):
+
+        R = 2 r / (b + sqrt(b^2 - 4 r^2)),  b = 1 + r^2 - t^2,
+        b^2 - 4 r^2 = (1 - r - t)(1 - r + t)(1 + r - t)(1 + r + t),
+
+    the root that stays finite as r -> 0, with 1 - r - t the shader's exact ``absorbed`` (floored at
+    ABSORPTION_FLOOR: R -> 1 with an infinite slope as absorption vanishes; b from it too, so that a
+    lossless fibre passing all light straight on returns none, not 0 / 0). For diffuse light,
+    whose directions are spread over the half circle it travels into, a fibre deflecting it by
+    pi - |phi| sends it back into the other half with probability 1 - |phi| / pi, so r is the
+    shader's ``reversal`` (in 2D, across fibres, where hair scatters: the longitudinal spread is
+    small)."""
+    absorbed = jnp.maximum(absorbed, ABSORPTION_FLOOR)
+    b = (absorbed + r) * (1.0 + t) + r * r  # 1 - t = absorbed + r: b > 0 also for r = 0, t = 1
+    discriminant = absorbed * (1.0 - r + t) * (1.0 + r - t) * (1.0 + r + t)
+    return 2.0 * r / (b + jnp.sqrt(jnp.maximum(discriminant, ABSORPTION_FLOOR**2)))  # finite slope at t = 1
+
+
+def backscattering_attenuation(a_f, a_b, reversal, absorbed):
+    """A_b: the light a point's hair volume returns to it from beneath, per unit arriving.
+
+    The light passes the first fibre (a_f, the light's own front half: it arrives collimated), is
+    diffuse from then on, comes back from the volume beneath (R = semi_infinite_reflectance for
+    r = reversal, t = a_f + a_b - r) and leaves through the first fibre's layer again, with its
+    own reflections between that layer and the volume: A_b = a_f R t / (1 - r R). With r = a_b
+    (every fibre keeping the light's direction or reversing it) this is Zinke et al.'s model
+    summed over all orders, R_inf - a_b, whose one- and three-reversal terms they approximate by
+    A_1 + A_3. Lossless, A_b = a_f: all the light comes back."""
+    r = reversal
+    t = jnp.maximum(a_f + a_b - r, 0.0)  # what keeps going: int E(phi) |phi| / pi dphi >= 0
+    R = semi_infinite_reflectance(r, t, absorbed)
+    return a_f * R * t / (1.0 - r * R)
 
 
 def lookup(tables, theta_i):
@@ -146,22 +196,6 @@ def lookup_window(leaf, theta_i, abs_phi):
             + t * ((1 - u) * at(row + 1, column) + u * at(row + 1, column + 1)))
 
 
-def window_intervals(centre):
-    """The window of azimuths within pi/2 of an outgoing azimuth ``centre`` = |phi| in [0, pi], as three
-    intervals [a, b] of |phi'| in [0, pi] (empty ones have a = b), for a lobe that depends on |phi'|:
-
-        [0, max(pi/2 - c, 0)]      the part of the window across phi' = 0,
-        [max(c - pi/2, 0), min(c + pi/2, pi)],
-        [min(3 pi/2 - c, pi), pi]  the part across phi' = pi.
-
-    At c = 0 they cover the back half twice over |phi'|, at c = pi the front half: the window's
-    mass at the two ends is the back and front mass of the lobe."""
-    half = math.pi / 2
-    return ((jnp.zeros_like(centre), jnp.maximum(half - centre, 0.0)),
-            (jnp.maximum(centre - half, 0.0), jnp.minimum(centre + half, math.pi)),
-            (jnp.minimum(3 * half - centre, math.pi), jnp.full_like(centre, math.pi)))
-
-
 class PathToLight(eqx.Module):
     """What the hairs between a point and the light do to the light (Zinke et al. 2008, 4.1)."""
 
@@ -187,10 +221,10 @@ def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
     )
 
 
-def backscattering(theta_i, theta_r, A_b, delta_b, variance):
-    """f_back = A_b M(theta_i - 2 Delta_b, theta_r; 4 sigma^2) / (2 pi): the light the hair beneath
-    a point sends back, A_b of it, uniformly in azimuth around a longitudinal lobe of shift
-    Delta_b and variance sigma^2 in theta_h (Zinke et al. 2008, eq. 17, renormalised).
+def backscattering(theta_i, theta_r, cos_half_phi, A_b, delta_b, variance):
+    """f_back = A_b M(theta_i - 2 Delta_b, theta_r; 4 sigma^2) (1 + cos phi) / (2 pi): the light the
+    hair beneath a point sends back, A_b of it, around a longitudinal lobe of shift Delta_b and
+    variance sigma^2 in theta_h, toward the light's side (Zinke et al. 2008, eq. 17, renormalised).
 
     Zinke et al. write f_back = 2 A_b g(theta_h - Delta_b, sigma^2) / (pi cos^2 theta_d), a Gaussian
     of unit area in theta_h. Over the directions it sends light to (cos theta_r dtheta_r dphi, the
@@ -201,11 +235,18 @@ def backscattering(theta_i, theta_r, A_b, delta_b, variance):
     peaks at theta_h = Delta_b when its first argument is theta_i - 2 Delta_b (folded back past
     a pole as the cuticle tilt is, lobes.fold_inclination), and has variance
     4 sigma^2 in theta_i + theta_r = 2 theta_h. So f_back returns A_b, as its definition says.
+
+    In azimuth the returned light leaves the volume on the side it came in from: a cardioid
+    (1 + cos phi) / (2 pi) = cos^2(phi/2) / pi of mass 1, twice the uniform 1 / (2 pi) toward the
+    light (phi = 0), none straight through. Measured on the bundled blond wig (research shader at
+    Mitsuba's material): uniform in azimuth, the multiple scattering under the light beside the
+    camera was 0.41x Mitsuba's, 0.73x as a cardioid.
     """
-    return A_b * deon_longitudinal(fold_inclination(theta_i - 2.0 * delta_b), theta_r, 4.0 * variance) * (0.5 / math.pi)
+    longitudinal = deon_longitudinal(fold_inclination(theta_i - 2.0 * delta_b), theta_r, 4.0 * variance)
+    return A_b * longitudinal * (jnp.square(cos_half_phi) / math.pi)
 
 
-def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter, cos_theta_i):
+def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
     """The multiple-scattering part of the model's combination (paper 5.2.3 pseudo code):
 
     F_direct = directFraction (f_s_direct + d_b f_back_direct)
@@ -218,13 +259,16 @@ def combine_multiple(path: PathToLight, f_back_direct, f_scatter, f_back_scatter
     is 1) the two are equal, and for the fractional counts of the blend T_f (1 - directFraction)
     stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop without vector
     instructions: 4x slower, measured).
+
+    ``f_back`` is f_back_direct where the point is lit (n = 0) and f_back_scatter behind n >= 1
+    fibres: one lobe of variance sigma_b^2 + sigma_f^2 (sigma_f^2 = n beta_f^2 vanishes at n = 0)
+    serves both, since the renderer's counts are 0 or >= 1 (a fractional count blends the two
+    with the spread of its own n). One evaluation, not two: the lobe is most of the model's cost.
     """
     direct = path.direct_fraction
-    local = direct * DENSITY_BACK * f_back_direct
-    scattered = path.transmittance * (1.0 - direct) * DENSITY_FRONT * (
-        f_scatter + math.pi * DENSITY_BACK * f_back_scatter
-    )
-    return (local + scattered) * cos_theta_i
+    back_weight = DENSITY_BACK * (direct + path.transmittance * (1.0 - direct) * DENSITY_FRONT * math.pi)
+    scattered = path.transmittance * (1.0 - direct) * DENSITY_FRONT * f_scatter
+    return (back_weight * f_back + scattered) * cos_theta_i
 
 
 def combine_single(f_direct, hair_count, cos_theta_i):

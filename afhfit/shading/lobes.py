@@ -11,7 +11,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import i0e
+from jax.custom_derivatives import SymbolicZero
 
 SQRT2 = math.sqrt(2.0)
 
@@ -63,14 +63,89 @@ def fold_inclination(theta):
     return jnp.where(theta > math.pi / 2, math.pi - theta, jnp.where(theta < -math.pi / 2, -math.pi - theta, theta))
 
 
+# I0(x) e^-x and I1(x) e^-x by Abramowitz and Stegun 9.8.1-9.8.4 (relative error below 5e-7,
+# under float32's resolution of the lobes): short polynomials, where jax.scipy.special.i0e's
+# Chebyshev series (and i1e's in its derivative) made the backscattering lobe 4x the cost of the
+# rest of the model's gradient (benchmarks/bench_shading.py).
+_I0_SMALL = (1.0, 3.5156229, 3.0899424, 1.2067492, 0.2659732, 0.0360768, 0.0045813)  # in (x / 3.75)^2
+_I1_SMALL = (0.5, 0.87890594, 0.51498869, 0.15084934, 0.02658733, 0.00301532, 0.00032411)  # I1 / x
+_I0_LARGE = (0.39894228, 0.01328592, 0.00225319, -0.00157565, 0.00916281,
+             -0.02057706, 0.02635537, -0.01647633, 0.00392377)  # in 3.75 / x, times x^-1/2
+_I1_LARGE = (0.39894228, -0.03988024, -0.00362018, 0.00163801, -0.01031555,
+             0.02282967, -0.02895312, 0.01787654, -0.00420059)
+_I1_MINUS_I0_LARGE = tuple(b - a for a, b in zip(_I0_LARGE, _I1_LARGE))  # exact 0 constant term
+
+
+def _horner(coefficients, t):
+    value = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        value = value * t + c
+    return value
+
+
+def _bessel_parts(x):
+    """(I0 e^-x, d/dx log(I0 e^-x) = I1/I0 - 1) for x >= 0; the slope from the polynomials'
+    difference, so it keeps its precision (-1/2x) for large x, where I1/I0 -> 1."""
+    is_small = x < 3.75
+    small = jnp.where(is_small, x, 3.75)  # where, not min/max: those split the gradient at the seam
+    large = jnp.where(is_small, 3.75, x)
+    t2, t = jnp.square(small / 3.75), 3.75 / large
+    i0_small = _horner(_I0_SMALL, t2)
+    p0_large = _horner(_I0_LARGE, t)
+    value = jnp.where(is_small, i0_small * jnp.exp(-small), p0_large * jax.lax.rsqrt(large))
+    slope = jnp.where(is_small, (small * _horner(_I1_SMALL, t2) - i0_small) / i0_small,
+                      t * _horner(_I1_MINUS_I0_LARGE[1:], t) / p0_large)
+    return value, slope
+
+
+def bessel_i0e(x):
+    """I0(x) e^{-x}, x >= 0, the exponentially scaled modified Bessel function of order 0."""
+    return _bessel_parts(x)[0]
+
+
+@jax.custom_jvp
 def deon_longitudinal(theta_i, theta_r, v):
     """M = exp(-sin theta_i sin theta_r / v) I0(cos theta_i cos theta_r / v) / (2 v sinh(1/v))
     (d'Eon et al. 2011's longitudinal lobe; pbrt-v4 Mp), peaking on the cone theta_r = -theta_i.
 
-    Written as i0e(a) exp(-2 sin^2((theta_i + theta_r)/2) / v) / (v (1 - exp(-2/v))): the large
+    Written as I0(a) e^-a exp(-2 sin^2((theta_i + theta_r)/2) / v) / (v (1 - exp(-2/v))): the large
     terms a - b - 1/v cancel analytically, so any v (0.0004 to 100) is stable in float32, and
     int M cos(theta_r) dtheta_r = 1 exactly for every theta_i (and, M being symmetric, over theta_i).
+    Its derivative is written out (_deon_longitudinal_jvp): autodiff carried every tangent of the
+    fit's Jacobian through each step of the Bessel polynomials.
     """
-    a = jnp.maximum(jnp.cos(theta_i) * jnp.cos(theta_r), 0.0) / v
+    return _deon_parts(theta_i, theta_r, v)[0]
+
+
+def _deon_parts(theta_i, theta_r, v):
+    cos_i, cos_r = jnp.cos(theta_i), jnp.cos(theta_r)
+    a = jnp.maximum(cos_i * cos_r, 0.0) / v
     exponent = -2.0 * jnp.square(jnp.sin(0.5 * (theta_i + theta_r))) / v
-    return i0e(a) * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v))
+    i0e, log_slope = _bessel_parts(a)
+    return i0e * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v)), a, exponent, log_slope
+
+
+def _deon_longitudinal_jvp(primals, tangents):
+    """dM = M [(I1/I0 - 1) da + de - dlog Z], Z = v (1 - e^{-2/v}), with
+    da = -(sin_i cos_r dtheta_i + cos_i sin_r dtheta_r) / v - a dv / v (0 where a is clamped),
+    de = -sin(theta_i + theta_r) (dtheta_i + dtheta_r) / v - e dv / v,
+    dlog Z = (1/v - (2/v^2) / (e^{2/v} - 1)) dv."""
+    theta_i, theta_r, v = primals
+    d_theta_i, d_theta_r, d_v = (t if not isinstance(t, SymbolicZero) else None for t in tangents)
+    value, a, exponent, log_slope = _deon_parts(theta_i, theta_r, v)
+    inverse_v = 1.0 / v
+    log_tangent = 0.0
+    if d_theta_i is not None or d_theta_r is not None:
+        lit = (jnp.cos(theta_i) * jnp.cos(theta_r) > 0.0) * log_slope
+        slope_sum = -jnp.sin(theta_i + theta_r) * inverse_v
+        if d_theta_i is not None:
+            log_tangent = log_tangent + (slope_sum - lit * jnp.sin(theta_i) * jnp.cos(theta_r) * inverse_v) * d_theta_i
+        if d_theta_r is not None:
+            log_tangent = log_tangent + (slope_sum - lit * jnp.cos(theta_i) * jnp.sin(theta_r) * inverse_v) * d_theta_r
+    if d_v is not None:
+        d_log_z = inverse_v - 2.0 * jnp.square(inverse_v) / jnp.expm1(2.0 * inverse_v)
+        log_tangent = log_tangent + (-(log_slope * a + exponent) * inverse_v - d_log_z) * d_v
+    return value, value * log_tangent
+
+
+deon_longitudinal.defjvp(_deon_longitudinal_jvp, symbolic_zeros=True)  # the geometry's tangents are zero

@@ -223,6 +223,26 @@ def azimuthal_back_mass(exit_phi, s):
     return periodic_cdf(math.pi / 2 - exit_phi, s) - periodic_cdf(-math.pi / 2 - exit_phi, s)
 
 
+def periodic_cdf_integral(x, s):
+    """Q(x) = int_{-pi}^{x} periodic_cdf, for any x: pi k^2 + k (x' + pi) + H(x'), x' = x - 2 pi k in
+    [-pi, pi), H = int_{-pi}^{x'} trimmed_logistic_cdf (log cosh in softplus form: exact as s -> 0,
+    where H(x') -> max(x', 0))."""
+    k = jnp.floor((x + math.pi) / (2.0 * math.pi))
+    x = x - 2.0 * math.pi * k
+    t = jnp.tanh(math.pi / (2.0 * s))
+    log_cosh_ratio = jnp.abs(x) - math.pi + 2.0 * s * (jax.nn.softplus(-jnp.abs(x) / s) - jax.nn.softplus(-math.pi / s))
+    return math.pi * k**2 + k * (x + math.pi) + 0.5 * log_cosh_ratio / t + 0.5 * (x + math.pi)
+
+
+def azimuthal_reversal_mass(exit_phi, s):
+    """int N_p (1 - |phi| / pi) dphi: the share of N_p that turns diffuse light around
+    (dual_scattering.semi_infinite_reflectance). With F(a) = C(a - Phi) - C(-a - Phi) the mass within
+    |phi| < a, it is (1/pi) int_0^pi F(a) da = (Q(pi - Phi) - 2 Q(-Phi) + Q(-pi - Phi)) / pi (closed form)."""
+    e = wrap_angle(exit_phi)
+    q = lambda x: periodic_cdf_integral(x, s)
+    return (q(math.pi - e) - 2.0 * q(-e) + q(-math.pi - e)) / math.pi
+
+
 # ---------------------------------------------------------------- the fibre across its width
 
 
@@ -282,14 +302,18 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
     """Front (|phi| > pi/2) and back energies of each p on TABLE_THETA_I, in the function's own
     normalisation (module docstring): for a path at inclination theta, int S cos(theta_i) domega_i
     over the half. M_p integrates to 1 over theta_i, so E_p = 1/2 int A_p(h, theta) m_p(h) dh with
-    m_p Np's mass in the half (closed form; the residual's is 1/2). Lobes left out count as
-    absorbed, so front + back + absorbed = 1."""
+    m_p Np's mass in the half (closed form; the residual's is 1/2), and the reversal energy with
+    azimuthal_reversal_mass (the residual's is 1/2). Lobes left out count as absorbed, so
+    front + back + absorbed = 1."""
     crossing = fibre_crossing(params, ds.TABLE_THETA_I)
     s = logistic_scale(params.azimuthal_roughness)
     back_mass = azimuthal_back_mass(crossing.exit_azimuth, s)  # (T, H, 3 lobes)
     back_mass = jnp.concatenate([back_mass, jnp.full(back_mass.shape[:-1] + (1,), 0.5, back_mass.dtype)], axis=-1)
     back = jnp.einsum("h,thp,thpc->tpc", crossing.weight, back_mass, crossing.attenuation)
     front = jnp.einsum("h,thp,thpc->tpc", crossing.weight, 1.0 - back_mass, crossing.attenuation)
+    reversal_mass = azimuthal_reversal_mass(crossing.exit_azimuth, s)
+    reversal_mass = jnp.concatenate([reversal_mass, jnp.full(back_mass.shape[:-1] + (1,), 0.5, back_mass.dtype)], axis=-1)
+    reversal = jnp.einsum("h,thp,thpc->tpc", crossing.weight, reversal_mass, crossing.attenuation)
     absorbed = jnp.einsum("h,thc->tc", crossing.weight, crossing.absorbed)
     present = jnp.asarray([x in lobes for x in LOBES], dtype=front.dtype)[None, :, None]
     absorbed = absorbed + jnp.sum((1.0 - present) * (front + back), axis=1)
@@ -297,6 +321,7 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
         front=front * present,
         back=back * present,
         absorbed=absorbed,
+        reversal=reversal * present,
         shift=lobe_shifts(params.cuticle_tilt),
         variance=0.25 * longitudinal_variance(params.longitudinal_roughness),  # v_p is in theta_i + theta_r = 2 theta_h
         window=window_energies(crossing, s) * present[:, None],
@@ -382,10 +407,9 @@ class ResearchShader(ds.DualScatteringShader):
         at = ds.lookup(table, geom.theta_i)
         window = ds.lookup_window(energies.window, geom.theta_i, jnp.abs(geom.phi))  # (P, 3, ...)
         path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
-        f_back_direct = ds.backscattering(geom.theta_i, geom.theta_r, at.A_b, at.delta_b, at.sigma_b2)
-        f_back_scatter = ds.backscattering(geom.theta_i, geom.theta_r, at.A_b, at.delta_b, at.sigma_b2 + path.variance)
+        f_back = ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, at.A_b, at.delta_b, at.sigma_b2 + path.variance)
         f_scatter = forward_scattering(params, window, geom.theta_i, geom.theta_r, path.variance)
-        return params.intensity * ds.combine_multiple(path, f_back_direct, f_scatter, f_back_scatter, geom.cos_theta_i)
+        return params.intensity * ds.combine_multiple(path, f_back, f_scatter, geom.cos_theta_i)
 
 
 # ---------------------------------------------------------------- preset values
