@@ -74,10 +74,6 @@ def fit_loss(problem, params) -> float:
     return float(0.5 * jnp.sum(jnp.square(problem.residuals.plain(y, problem.args(len(problem.stages) - 1)))))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open since the shadow rays and the renormalised Dual Scattering (2026-12-15): the fit beats "
-    "the true controls on its train loss but scores 0.53 heldout against their 0.38 (bound 1.1x); "
-    "binary shadows of another seed's fibres differ pixel by pixel where grid counts blurred them"))
 def test_a_groom_of_another_seed_fits_as_well_as_the_true_controls(references):
     scene = wig_scene(references, seed=2)
     result = fit(scene, progress=None)

@@ -67,6 +67,35 @@ def test_longitudinal_term_is_de_eons_and_reciprocal():
         np.testing.assert_allclose(swapped, ours, rtol=1e-12)
 
 
+@pytest.mark.parametrize("v", [4e-4, 0.01, 0.3, 5.0, 100.0])
+def test_longitudinal_derivative_is_de_eons_exact_one(v):
+    """The written-out derivative of d'Eon's lobe (lobes.deon_longitudinal's JVP, A&S Bessel
+    polynomials) against central differences of the lobe written with scipy's exact i0e, in every
+    argument, razor-thin to flat; and the Bessel parts against scipy's i0e and i1e."""
+    from scipy import special
+
+    from afhfit.shading import lobes
+
+    def exact(ti, tr, v):
+        a = np.maximum(np.cos(ti) * np.cos(tr), 0) / v
+        return special.i0e(a) * np.exp(-2 * np.sin(0.5 * (ti + tr)) ** 2 / v) / (v * -np.expm1(-2 / v))
+
+    rng = np.random.default_rng(3)
+    ti, tr = rng.uniform(-1.5, 1.5, (2, 500))
+    with jax.enable_x64(True):
+        grads = jax.vmap(jax.grad(lambda a, b, c: lobes.deon_longitudinal(a, b, c), argnums=(0, 1, 2)), (0, 0, None))(ti, tr, v)
+        x = np.concatenate([np.linspace(0, 10, 2001), np.geomspace(10, 1e5, 200)])
+        value, slope = (np.asarray(y) for y in lobes._bessel_parts(jnp.asarray(x)))
+    np.testing.assert_allclose(value, special.i0e(x), rtol=6e-7)
+    np.testing.assert_allclose(slope, special.i1e(x) / special.i0e(x) - 1, rtol=2e-3, atol=5e-7)
+    h = 1e-7
+    numeric = [(exact(ti + h, tr, v) - exact(ti - h, tr, v)) / (2 * h), (exact(ti, tr + h, v) - exact(ti, tr - h, v)) / (2 * h),
+               (exact(ti, tr, v * (1 + h)) - exact(ti, tr, v * (1 - h))) / (2 * h * v)]
+    for ours, theirs in zip(grads, numeric):
+        # the polynomials' I1/I0 - 1 ~ -1/2a is good to 1e-3 of itself for a ~ 1e4 (v = 4e-4): 5e-4 of the largest slope
+        assert np.max(np.abs(np.asarray(ours) - theirs)) <= 1e-3 * np.max(np.abs(theirs))
+
+
 def test_fresnel_limits():
     for eta in (1.1, 1.55, 3.0):
         f0, t0 = research.fresnel(jnp.float32(1.0), eta)
