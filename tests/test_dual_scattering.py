@@ -64,3 +64,53 @@ def test_research_window_energies_conserve_and_meet_the_halves():
     phi = np.asarray(ds.WINDOW_CENTRES)
     total = 2 * np.trapezoid(window, phi, axis=1) / math.pi  # over the circle, both signs of phi
     np.testing.assert_allclose(total, np.asarray(energies.front + energies.back), rtol=5e-3)
+
+
+@pytest.mark.parametrize("s", [0.002, 0.05, 0.3, 2.0, 50.0])
+def test_research_reversal_mass_is_the_diffuse_turning_around_share(s):
+    """azimuthal_reversal_mass = int N_p (1 - |phi|/pi) dphi (closed form) against quadrature,
+    razor-thin to flat, for exit azimuths anywhere on the circle and beyond it."""
+    with jax.enable_x64(True):
+        for exit_phi in (-7.0, -3.0, -1.0, 0.0, 0.4, 2.5, math.pi, 5.0, 9.0):
+            density = lambda phi: float(research.azimuthal(jnp.float64(phi), exit_phi, s))
+            centre = (exit_phi + math.pi) % (2 * math.pi) - math.pi
+            points = [x for x in (centre, -centre) if -math.pi < x < math.pi] or None
+            expected = integrate.quad(lambda phi: density(phi) * (1 - abs(phi) / math.pi), -math.pi, math.pi,
+                                      points=points, limit=400, epsabs=1e-12)[0]
+            ours = float(research.azimuthal_reversal_mass(jnp.float64(exit_phi), s))
+            assert ours == pytest.approx(expected, abs=1e-7)
+
+
+@pytest.mark.parametrize("width", [0.5, 20.0, 80.0])
+def test_afc_reversal_masses_are_the_diffuse_turning_around_share(width):
+    values = {k: v for k, v in default_preset("afc").values.items() if not isinstance(v, dict)}
+    c = afc.params_from_values({**values, "tt_azimuthal_width": width, "glint_width": width, "glint_intensity": 2.0}, "test").single
+    with jax.enable_x64(True):
+        ours = np.asarray(afc.azimuthal_reversal_masses(c, frozenset(afc.LOBES + ("glints",))))
+    g, w = float(afc.glint_angle(c.glint_angle_range, 0.5)), math.radians(width)
+    gauss = lambda x: math.exp(-0.5 * (x / w) ** 2)
+    lobes = [lambda phi: math.cos(phi / 2), lambda phi: gauss(math.pi - abs(phi)),
+             lambda phi: math.cos(phi / 2) + 2.0 * gauss(g - abs(phi))]
+    for k, lobe in enumerate(lobes):
+        expected = integrate.quad(lambda phi: lobe(phi) * (1 - abs(phi) / math.pi), -math.pi, math.pi,
+                                  points=[-g, 0.0, g], limit=400, epsabs=1e-12)[0]
+        assert ours[k] == pytest.approx(expected, rel=1e-5, abs=1e-9)
+
+
+def test_semi_infinite_reflectance_is_the_layer_recursion_and_its_limits():
+    """R against R = r + t^2 R / (1 - r R) iterated; lossless it returns everything, with no
+    turning around nothing, and its gradients stay finite at zero absorption."""
+    with jax.enable_x64(True):
+        for r, t in [(0.1, 0.6), (0.3, 0.5), (0.02, 0.9), (0.5, 0.1)]:
+            R = 0.0
+            for _ in range(20000):
+                R = r + t * t * R / (1 - r * R)
+            ours = float(ds.semi_infinite_reflectance(jnp.float64(r), jnp.float64(t), jnp.float64(1 - r - t)))
+            assert ours == pytest.approx(R, rel=1e-9)
+        assert float(ds.semi_infinite_reflectance(jnp.float64(0.2), jnp.float64(0.8), jnp.float64(0.0))) == pytest.approx(1.0, abs=3e-3)
+        assert float(ds.semi_infinite_reflectance(jnp.float64(0.0), jnp.float64(1.0), jnp.float64(0.0))) == 0.0
+    for absorbed in (0.0, 1e-9):
+        # a fibre passing 1 - r - absorbed on, turning r around (all of it in its front half)
+        grads = jax.grad(lambda r, a: ds.backscattering_attenuation(1.0 - a, 0.0, r, a), argnums=(0, 1))(
+            jnp.float32(0.1), jnp.float32(absorbed))
+        assert all(np.isfinite(np.asarray(g)) for g in grads)

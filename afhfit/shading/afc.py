@@ -331,8 +331,8 @@ def azimuthal_reversal_masses(c: LobeControls, lobes) -> jnp.ndarray:
         trt = jnp.asarray(cos_half)
         if "glints" in lobes:
             g, w = glint_angle(c.glint_angle_range, 0.5), c.glint_width
-            height = lambda x: jnp.exp(-0.5 * (x / w) ** 2)
-            glints = (1.0 - g / math.pi) * unit_height_gaussian_mass(g - math.pi, g, w) + (w**2 / math.pi) * (height(g - math.pi) - height(g))
+            glints = ((1.0 - g / math.pi) * unit_height_gaussian_mass(g - math.pi, g, w)
+                      + (w**2 / math.pi) * (unit_height_gaussian(g - math.pi, w) - unit_height_gaussian(g, w)))
             trt = trt + 2.0 * c.glint_intensity * glints
     else:
         trt = zero

@@ -307,13 +307,14 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
     front + back + absorbed = 1."""
     crossing = fibre_crossing(params, ds.TABLE_THETA_I)
     s = logistic_scale(params.azimuthal_roughness)
-    back_mass = azimuthal_back_mass(crossing.exit_azimuth, s)  # (T, H, 3 lobes)
-    back_mass = jnp.concatenate([back_mass, jnp.full(back_mass.shape[:-1] + (1,), 0.5, back_mass.dtype)], axis=-1)
-    back = jnp.einsum("h,thp,thpc->tpc", crossing.weight, back_mass, crossing.attenuation)
-    front = jnp.einsum("h,thp,thpc->tpc", crossing.weight, 1.0 - back_mass, crossing.attenuation)
-    reversal_mass = azimuthal_reversal_mass(crossing.exit_azimuth, s)
-    reversal_mass = jnp.concatenate([reversal_mass, jnp.full(back_mass.shape[:-1] + (1,), 0.5, back_mass.dtype)], axis=-1)
-    reversal = jnp.einsum("h,thp,thpc->tpc", crossing.weight, reversal_mass, crossing.attenuation)
+
+    def energy(mass):  # (T, H, 3 lobes) masses of N_p, the residual's 1/2 appended: (T, P, 3)
+        mass = jnp.concatenate([mass, jnp.full(mass.shape[:-1] + (1,), 0.5, mass.dtype)], axis=-1)
+        return jnp.einsum("h,thp,thpc->tpc", crossing.weight, mass, crossing.attenuation)
+
+    back_mass = azimuthal_back_mass(crossing.exit_azimuth, s)
+    back, front = energy(back_mass), energy(1.0 - back_mass)
+    reversal = energy(azimuthal_reversal_mass(crossing.exit_azimuth, s))
     absorbed = jnp.einsum("h,thc->tc", crossing.weight, crossing.absorbed)
     present = jnp.asarray([x in lobes for x in LOBES], dtype=front.dtype)[None, :, None]
     absorbed = absorbed + jnp.sum((1.0 - present) * (front + back), axis=1)
