@@ -203,15 +203,16 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
     alpha_f, alpha_b = (wf * shifts[:, None]).sum(0) / a_f, (wb * shifts[:, None]).sum(0) / a_b
     beta_f2, beta_b2 = (wf * variances[:, None]).sum(0) / a_f, (wb * variances[:, None]).sum(0) / a_b
     d = 1 - a_f**2
-    # A_b: through the first fibre (a_f), back from the semi-infinite volume beneath for diffuse
-    # light (R by the layer recursion R = r + t^2 R / (1 - r R), iterated), out through the first
-    # fibre's layer with its reflections in between
+    # A_b: collimated light entering between the fibres meets one (a_b back, a_f on), the
+    # semi-infinite volume beneath returns the diffuse rest (R by the layer recursion
+    # R = r + t^2 R / (1 - r R), iterated) through that layer, and the point's fibre passes it on
+    # with its reflections between it and the volume
     r = (np.array(reversal_e)[:, None] * colors / energy).sum(0)
     t = a_f + a_b - r
     R = np.zeros(3)
     for _ in range(5000):
         R = r + t**2 * R / (1 - r * R)
-    A_b = a_f * R * t / (1 - r * R)
+    A_b = t * (a_b + a_f * R * t / (1 - r * R)) / (1 - r * R)
     delta_b = alpha_b * (1 - 2 * a_b**2 / d**2) + alpha_f * (2 * d**2 + 4 * a_f**2 * a_b**2) / d**3
     sigma_b = (1 + 1.0 * a_f**2) * (a_b * np.sqrt(2 * beta_f2 + beta_b2) + a_b**3 * np.sqrt(2 * beta_f2 + 3 * beta_b2)) / (a_b + a_b**3)
 

@@ -24,12 +24,13 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
 - (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
   the shader (no cancellation as absorption goes to zero) and floored at DENOMINATOR_FLOOR;
 - the backscattering attenuation A_b is not Zinke et al.'s A_1 + A_3 but the light a semi-infinite
-  volume of fibres returns past the point in a two-stream model whose turning-around fraction is
-  that of *diffuse* light (semi_infinite_reflectance, why there). Zinke et al.'s series is the
-  same model with the turning-around fraction of the light's own direction, a_b: light that a
-  fibre sends sideways into the front half never comes back in it, and on the bundled blond wig
-  under a light beside the camera its local backscattering was 1/8 of Mitsuba's multiple
-  scattering.
+  volume of fibres, entered between the fibres, returns to the point in a two-stream model whose
+  turning-around fraction is that of *diffuse* light (semi_infinite_reflectance and
+  backscattering_attenuation, why there). Zinke et al.'s series is the same model with the
+  turning-around fraction of the light's own direction, a_b, entered through the point's fibre:
+  light that a fibre sends sideways into the front half never comes back in it, and on the
+  bundled blond wig under a light beside the camera its local backscattering was 1/8 of
+  Mitsuba's multiple scattering.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ from .lobes import deon_longitudinal, fold_inclination
 # counts n come from rays against the real fibres and A_b from the whole volume beneath
 # (backscattering_attenuation); measured against Mitsuba on both bundled wigs (research shader at
 # the references' material, benchmarks/bench_transport.py), 0.7 left the multiple scattering at
-# 0.26-0.58x Mitsuba's for every light, 1 at 0.41-1.16x: they stay in the formulas, at 1.
+# 0.26-0.58x Mitsuba's for every light, 1 at 0.41-1.16x (before A_b counted the light entering
+# between the fibres): they stay in the formulas, at 1.
 DENSITY_FRONT = 1.0
 DENSITY_BACK = 1.0
 WEIGHT_FLOOR = 1e-12  # energy fractions below this do not weight the averaged shifts and widths
@@ -148,19 +150,25 @@ def semi_infinite_reflectance(r, t, absorbed):
 
 
 def backscattering_attenuation(a_f, a_b, reversal, absorbed):
-    """A_b: the light a point's hair volume returns to it from beneath, per unit arriving.
+    """A_b: the light a lit point's hair volume returns to it from beneath, per unit arriving.
 
-    The light passes the first fibre (a_f, the light's own front half: it arrives collimated), is
-    diffuse from then on, comes back from the volume beneath (R = semi_infinite_reflectance for
-    r = reversal, t = a_f + a_b - r) and leaves through the first fibre's layer again, with its
-    own reflections between that layer and the volume: A_b = a_f R t / (1 - r R). With r = a_b
-    (every fibre keeping the light's direction or reversing it) this is Zinke et al.'s model
-    summed over all orders, R_inf - a_b, whose one- and three-reversal terms they approximate by
-    A_1 + A_3. Lossless, A_b = a_f: all the light comes back."""
+    The light enters the volume between the fibres, not through the point's own (a fibre's width
+    of shadow is nothing to a diffusion several fibres wide), and meets its first fibre collimated:
+    that one sends a_b back and a_f on, diffuse from then on, to the volume beneath (R =
+    semi_infinite_reflectance for r = reversal, t = a_f + a_b - r), which returns it through the
+    first layer: R_collimated = a_b + a_f R t / (1 - r R). The point's fibre passes t of what
+    arrives from below on toward the light's side, with the reflections between it and the volume:
+    A_b = t R_collimated / (1 - r R). Lossless, A_b = 1: all the light comes back.
+
+    Zinke et al. send the light through the point's fibre first (A_1 + A_3 is, with r = a_b, the
+    one- and three-reversal part of a_f (R_inf - a_b)): measured against Mitsuba (research shader at
+    the references' material), the brown wig's multiple scattering under the light beside the
+    camera was then 0.60x Mitsuba's, 1.05x between the fibres (blond 1.16x and 1.22x)."""
     r = reversal
     t = jnp.maximum(a_f + a_b - r, 0.0)  # what keeps going: int E(phi) |phi| / pi dphi >= 0
     R = semi_infinite_reflectance(r, t, absorbed)
-    return a_f * R * t / (1.0 - r * R)
+    returned_between_fibres = a_b + a_f * R * t / (1.0 - r * R)
+    return t * returned_between_fibres / (1.0 - r * R)
 
 
 def lookup(tables, theta_i):
