@@ -63,7 +63,7 @@ def test_longitudinal_term_is_de_eons_and_reciprocal():
         with jax.enable_x64(True):
             ours = np.asarray(research.longitudinal(jnp.asarray(ti), jnp.asarray(tr), jnp.float64(v)))
             swapped = np.asarray(research.longitudinal(jnp.asarray(tr), jnp.asarray(ti), jnp.float64(v)))
-        np.testing.assert_allclose(ours, direct, rtol=1e-6)  # lobes.bessel_i0e: Abramowitz and Stegun, 5e-7
+        np.testing.assert_allclose(ours, direct, rtol=1e-6)  # lobes._bessel_parts: Abramowitz and Stegun, 5e-7
         np.testing.assert_allclose(swapped, ours, rtol=1e-12)
 
 
@@ -206,7 +206,7 @@ def test_single_scattering_is_pbrts_hair_function_averaged_over_h():
             ours = np.asarray(single(shader, in_float64(stored), geometry64(ti, tr, ph)))
         reference = reference_scattering(ti, tr, ph, float(c["ior"]), c["absorption"], float(c["cuticle_tilt"]) * DEG,
                                          float(c["longitudinal_roughness"]), float(c["azimuthal_roughness"]))
-        np.testing.assert_allclose(ours, reference, rtol=1e-6, atol=1e-14)  # lobes.bessel_i0e: 5e-7
+        np.testing.assert_allclose(ours, reference, rtol=1e-6, atol=1e-14)  # lobes._bessel_parts: 5e-7
 
 
 # ---------------------------------------------------------------- energy: the white furnace

@@ -98,11 +98,6 @@ def _bessel_parts(x):
     return value, slope
 
 
-def bessel_i0e(x):
-    """I0(x) e^{-x}, x >= 0, the exponentially scaled modified Bessel function of order 0."""
-    return _bessel_parts(x)[0]
-
-
 @jax.custom_jvp
 def deon_longitudinal(theta_i, theta_r, v):
     """M = exp(-sin theta_i sin theta_r / v) I0(cos theta_i cos theta_r / v) / (2 v sinh(1/v))
@@ -118,11 +113,12 @@ def deon_longitudinal(theta_i, theta_r, v):
 
 
 def _deon_parts(theta_i, theta_r, v):
+    """M and what its derivative reuses: a, the exponent, d log(I0 e^-a) / da, cos theta_i, cos theta_r."""
     cos_i, cos_r = jnp.cos(theta_i), jnp.cos(theta_r)
     a = jnp.maximum(cos_i * cos_r, 0.0) / v
     exponent = -2.0 * jnp.square(jnp.sin(0.5 * (theta_i + theta_r))) / v
     i0e, log_slope = _bessel_parts(a)
-    return i0e * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v)), a, exponent, log_slope
+    return i0e * jnp.exp(exponent) / (v * -jnp.expm1(-2.0 / v)), a, exponent, log_slope, cos_i, cos_r
 
 
 def _deon_longitudinal_jvp(primals, tangents):
@@ -132,16 +128,16 @@ def _deon_longitudinal_jvp(primals, tangents):
     dlog Z = (1/v - (2/v^2) / (e^{2/v} - 1)) dv."""
     theta_i, theta_r, v = primals
     d_theta_i, d_theta_r, d_v = (t if not isinstance(t, SymbolicZero) else None for t in tangents)
-    value, a, exponent, log_slope = _deon_parts(theta_i, theta_r, v)
+    value, a, exponent, log_slope, cos_i, cos_r = _deon_parts(theta_i, theta_r, v)
     inverse_v = 1.0 / v
     log_tangent = 0.0
     if d_theta_i is not None or d_theta_r is not None:
-        lit = (jnp.cos(theta_i) * jnp.cos(theta_r) > 0.0) * log_slope
+        lit = (cos_i * cos_r > 0.0) * log_slope
         slope_sum = -jnp.sin(theta_i + theta_r) * inverse_v
         if d_theta_i is not None:
-            log_tangent = log_tangent + (slope_sum - lit * jnp.sin(theta_i) * jnp.cos(theta_r) * inverse_v) * d_theta_i
+            log_tangent = log_tangent + (slope_sum - lit * jnp.sin(theta_i) * cos_r * inverse_v) * d_theta_i
         if d_theta_r is not None:
-            log_tangent = log_tangent + (slope_sum - lit * jnp.cos(theta_i) * jnp.sin(theta_r) * inverse_v) * d_theta_r
+            log_tangent = log_tangent + (slope_sum - lit * cos_i * jnp.sin(theta_r) * inverse_v) * d_theta_r
     if d_v is not None:
         d_log_z = inverse_v - 2.0 * jnp.square(inverse_v) / jnp.expm1(2.0 * inverse_v)
         log_tangent = log_tangent + (-(log_slope * a + exponent) * inverse_v - d_log_z) * d_v
