@@ -67,22 +67,42 @@ def test_wide_fibre_covers_whole_pixels_and_keeps_its_area():
 def test_two_crossing_fibres_composite_front_to_back():
     cam = camera()
     col, row = 32, 20
-    # back fibre (listed first): vertical through column 32's centre, 6 units from the camera
+    # back fibre (listed first): vertical through column 32's centre, 6 units from the camera;
+    # front fibre: horizontal along row 20's centre, 5 units away, ends on pixel edges. Both half a
+    # pixel wide, so that each covers two of the pixel's four columns (rows) of mask sub-samples
     back = (world_at(cam, col + 0.5, 5, 6.0), world_at(cam, col + 0.5, 40, 6.0))
-    # front fibre: horizontal along row 20's centre, 5 units away, ends on pixel edges
     front = (world_at(cam, 10, row + 0.5, 5.0), world_at(cam, 50, row + 0.5, 5.0))
-    d_back, d_front = 0.3 * 6.0 / focal_length(cam), 0.4 * 5.0 / focal_length(cam)
+    d_back, d_front = 0.5 * 6.0 / focal_length(cam), 0.5 * 5.0 / focal_length(cam)
     frags = rasterise(cam, fibres(back, front, diameter=np.array([d_back, d_front])), 1, min_weight=1e-6)
     a_front = silhouette_width(cam, d_front, front[0])  # one pixel of length times the width
     a_back = d_back * focal_length(cam) * np.sqrt(6.0**2 + back[0][0] ** 2) / 6.0**2
     here = frags.pixel == row * cam.width + col
     weight = dict(zip(frags.strand_id[here], frags.weight[here]))
     assert weight[1] == pytest.approx(a_front, rel=1e-4)
-    assert weight[0] == pytest.approx(a_back * (1 - a_front), rel=1e-4)
-    assert frags.alpha[row, col] == pytest.approx(a_front + a_back - a_front * a_back, rel=1e-4)
+    # the front fibre covers half of the back one's sub-samples: its exact area, half seen
+    assert weight[0] == pytest.approx(0.5 * a_back, rel=1e-4)
+    assert weight[0] == pytest.approx(a_back * (1 - a_front), rel=1e-2)  # the area it hides (to perspective)
+    assert frags.alpha[row, col] == pytest.approx(a_front + 0.5 * a_back, rel=1e-4)
     # elsewhere on the back fibre nothing is in front
     other = frags.pixel == (row + 5) * cam.width + col
     assert frags.weight[other].sum() == pytest.approx(a_back, rel=1e-4)
+
+
+@pytest.mark.parametrize("behind_offset, hidden", [(0.625, False), (0.375, True)])
+def test_a_fibre_beside_another_is_seen_whole_and_one_behind_it_not_at_all(behind_offset, hidden):
+    """Fibres a quarter of a pixel wide along one pixel row: the front one over the row's second
+    quarter, the back one over the third (side by side) or the second (right behind). Compositing
+    by areas alone would see 3/4 of the back one either way."""
+    cam = camera()
+    row = 20
+    front = (world_at(cam, 10, row + 0.375, 5.0), world_at(cam, 50, row + 0.375, 5.0))
+    back = (world_at(cam, 10, row + behind_offset, 6.0), world_at(cam, 50, row + behind_offset, 6.0))
+    diameters = np.array([0.25 * 5.0, 0.25 * 6.0]) / focal_length(cam)
+    frags = rasterise(cam, fibres(front, back, diameter=diameters), 1, min_weight=1e-6)
+    pixels = (frags.pixel >= row * cam.width + 12) & (frags.pixel < row * cam.width + 48)
+    area_back = silhouette_width(cam, diameters[1], back[0]) * 36  # 36 pixels of its length
+    seen_back = frags.weight[pixels & (frags.strand_id == 1)].sum()
+    assert seen_back == pytest.approx(0.0 if hidden else area_back, rel=1e-3, abs=1e-6)
 
 
 def test_fragment_geometry_is_on_the_fibre():

@@ -6,11 +6,21 @@ covers a cell by
 
     alpha = min(1, projected area of the fibre inside the cell / cell area),
 
-the fibres in one cell are composited front to back by depth,
+the fibres in one cell are composited front to back by depth, and a fibre is hidden where the
+fibres in front of it cover it, not where they would on average:
 
-    weight_k = alpha_k * prod_{j<k} (1 - alpha_j),
+    weight_k = alpha_k * |M_k minus (M_1 u ... u M_{k-1})| / |M_k|,
 
-and a fragment is one strand in one pixel: its weight is the mean of its cells' weights, its
+with M_k the cell's MASK_SIDE x MASK_SIDE sub-samples the fibre's ribbon covers (an A-buffer's
+coverage mask, Carpenter 1984; a fibre that covers none of them is seen through the share of the
+cell's sub-samples left uncovered). The areas stay exact; the masks only say where in the cell a
+fibre lies. Compositing by areas alone, weight_k = alpha_k prod_{j<k} (1 - alpha_j), takes the
+fibres of a cell as lying at random within it, and a layer of fibres side by side then lets
+through what it covers: on the 100k-strand wig at 2 x 2 cells per pixel, the weight it gave the
+fibres the front light's shadow rays find lit was 54% (58% at 4 x 4 cells, 62% at 8 x 8: it
+converges as 1 / antialias), where Mitsuba's camera rays meet lit fibres 64.5% of the time.
+
+A fragment is one strand in one pixel: its weight is the mean of its cells' weights, its
 position, tangent and diameter their weighted means. A pixel's alpha (coverage) is the sum of its
 fragments' weights. Fragments lighter than ``min_weight`` are dropped and accounted for in the
 stats.
@@ -53,6 +63,7 @@ OPAQUE = 1.0 - 1e-9  # alpha clamp so that log(1 - alpha) stays finite
 NEGLIGIBLE = 0.5
 CULL = 0.05  # cells where the transmittance in front is below CULL * min_weight are not rasterised
 CULL_RADIUS = 2  # pixels: the dilation of the transmittance map for the segment and column tests
+MASK_SIDE = 4  # coverage-mask sub-samples per cell and axis (bits of a uint16, row-major in film y, x)
 
 
 @dataclass(frozen=True)
@@ -276,11 +287,35 @@ def cover_cells(strips: Strips, occlusion: Occlusion):
     top_lo, top_hi = axis_lo[k] + half_lo[k] - row, axis_hi[k] + half_hi[k] - row
     bot_lo, bot_hi = axis_lo[k] - half_lo[k] - row, axis_hi[k] - half_hi[k] - row
     area = (hi - lo)[k] * (_mean_clip(top_lo, top_hi) - _mean_clip(bot_lo, bot_hi))
+    mask = coverage_mask(col[k], lo[k], hi[k], bot_lo, bot_hi, top_lo, top_hi, steep[k])
     source = s[k]
     tau = (0.5 * (along_lo + along_hi) * fraction)[k]
     tau = np.where(r.flipped[source], 1 - tau, tau)
     major, minor = col[k], row
-    return np.where(steep[k], minor, major), np.where(steep[k], major, minor), area, tau, source, culled
+    return np.where(steep[k], minor, major), np.where(steep[k], major, minor), area, mask, tau, source, culled
+
+
+def coverage_mask(col, lo, hi, bot_lo, bot_hi, top_lo, top_hi, steep) -> np.ndarray:
+    """The MASK_SIDE^2 sub-samples of each cell a ribbon's piece covers, as uint16 bits.
+
+    The piece spans [lo, hi] of the cell column starting at ``col`` along the major axis; its
+    minor-axis edges, relative to the cell's row, run linearly from bot_lo / top_lo at lo to
+    bot_hi / top_hi at hi. Sub-sample (i, j) sits at (i + 1/2, j + 1/2) / MASK_SIDE of the cell;
+    its bit is y * MASK_SIDE + x in film axes (so a steep ribbon's major axis is y).
+    """
+    mask = np.zeros(len(col), np.uint16)
+    span = np.maximum(hi - lo, np.float32(1e-12))
+    for i in range(MASK_SIDE):
+        u = col + np.float32((i + 0.5) / MASK_SIDE)
+        inside = (u >= lo) & (u < hi)
+        f = (u - lo) / span
+        bot, top = bot_lo + (bot_hi - bot_lo) * f, top_lo + (top_hi - top_lo) * f
+        for j in range(MASK_SIDE):
+            v = np.float32((j + 0.5) / MASK_SIDE)
+            covered = inside & (bot <= v) & (v < top)
+            bit = np.where(steep, i * MASK_SIDE + j, j * MASK_SIDE + i).astype(np.uint16)
+            mask |= covered.astype(np.uint16) << bit
+    return mask
 
 
 @dataclass(frozen=True)
@@ -290,6 +325,7 @@ class CellEntries:
     cell: np.ndarray  # int64, (row * width + col) * aa^2 + sub_row * aa + sub_col
     depth: np.ndarray  # float32
     area: np.ndarray  # float32, cells
+    mask: np.ndarray  # uint16, the sub-samples covered (coverage_mask)
     strand: np.ndarray  # int32
     segment: np.ndarray  # int32, index into Groom.segments()
     t: np.ndarray  # float32, position along that segment, 0 at its start
@@ -323,7 +359,7 @@ def rasterise_strips(strips: Strips, film: Film, log_t_front: np.ndarray, occlus
     ``t = tau (1/z1) / (1/z(tau))`` along the 3D segment. Returns the entries and the culled
     weight bound (sum of area * transmittance, in cells).
     """
-    col, row, area, tau, source, culled = cover_cells(strips, occlusion)
+    col, row, area, mask, tau, source, culled = cover_cells(strips, occlusion)
     cell, inside = film.cells(col, row)
     log_t = log_t_front[cell]
     covered = inside & (area > 0)
@@ -335,7 +371,7 @@ def rasterise_strips(strips: Strips, film: Film, log_t_front: np.ndarray, occlus
     inv_depth = iz0 + tau * (iz1 - iz0)
     entries = CellEntries(
         cell=cell[keep], depth=(1.0 / inv_depth).astype(np.float32), area=area[keep].astype(np.float32),
-        strand=strips.strand[s], segment=strips.segment[s], t=(tau * iz1 / inv_depth).astype(np.float32),
+        mask=mask[keep], strand=strips.strand[s], segment=strips.segment[s], t=(tau * iz1 / inv_depth).astype(np.float32),
     )
     return entries, culled
 
@@ -450,16 +486,31 @@ def depth_order(entries: CellEntries, n_cells: int) -> np.ndarray:
     return sort_order((entries.cell << depth_bits) | quantised, n_cells << depth_bits)
 
 
-def composite(cell: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Front-to-back weights within each cell: ``alpha_k prod_{j<k} (1 - alpha_j)``.
+def composite(cell: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Front-to-back weights within each cell: alpha_k times the share of its mask M_k that the
+    masks in front leave uncovered (module docstring); entries sorted by cell, then depth."""
+    covered_before = masks_in_front(cell, mask)
+    mine = np.bitwise_count(mask)
+    free = np.where(mine > 0, np.bitwise_count(mask & ~covered_before) / np.maximum(mine, 1),
+                    np.bitwise_count(~covered_before) / MASK_SIDE**2)
+    return alpha * free
 
-    Entries must be sorted by cell, then depth. The product is a cumulative sum of log(1 - alpha)
-    from which each cell's sum before its first entry is subtracted.
-    """
-    log_t = np.log1p(-np.minimum(alpha.astype(np.float64), OPAQUE))
-    before = np.cumsum(log_t) - log_t
-    starts = _run_starts(cell)
-    return alpha * np.exp(before - np.repeat(before[starts], np.diff(np.append(starts, len(cell)))))
+
+def masks_in_front(cell: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """For each entry, the union of the masks before it in its cell (entries sorted by cell): a
+    segmented prefix OR by doubling (Hillis and Steele), log2 of the longest cell's steps."""
+    union = mask.copy()
+    shift = 1
+    while shift < len(mask):
+        same = cell[shift:] == cell[:-shift]
+        if not same.any():
+            break
+        union[shift:] |= np.where(same, union[:-shift], 0).astype(mask.dtype)
+        shift *= 2
+    before = np.zeros_like(mask)
+    same = cell[1:] == cell[:-1]
+    before[1:] = np.where(same, union[:-1], 0)
+    return before
 
 
 @dataclass(frozen=True)
@@ -480,7 +531,8 @@ def composite_entries(entries: CellEntries, film: Film) -> CellWeights:
     cell, strand = entries.cell[order], entries.strand[order]
     starts = _run_starts(cell, strand)
     area = np.add.reduceat(entries.area[order], starts) if len(starts) else entries.area[:0]
-    weight = composite(cell[starts], np.minimum(area, 1.0)) / (film.aa * film.aa)
+    mask = np.bitwise_or.reduceat(entries.mask[order], starts) if len(starts) else entries.mask[:0]
+    weight = composite(cell[starts], np.minimum(area, 1.0), mask) / (film.aa * film.aa)
     return CellWeights(cell[starts] // (film.aa * film.aa), strand[starts], weight, order[starts])
 
 
