@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from afhfit.errors import InputError  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
 from afhfit.reference import BLOND_HAIR, BROWN_HAIR, relative_rmse, render_reference, select_variant  # noqa: E402
-from afhfit.reference.mitsuba import curve_file, groom_digest  # noqa: E402
+from afhfit.reference.mitsuba import CURVE_SHAPE, POLYLINE_PIECES, curve_file, groom_digest  # noqa: E402
 from afhfit.scene import load_scene  # noqa: E402
 
 HAIR = {"blond": BLOND_HAIR, "brown": BROWN_HAIR}
@@ -174,7 +174,9 @@ def render_command(args: argparse.Namespace) -> dict:
         "scene": os.path.relpath(scene.path.resolve(), args.out.resolve()),
         "scene_name": scene.name,
         "renderer": {"mitsuba": mi.__version__, "variant": variant, "integrator": "path",
-                     "sampler": "independent", "rfilter": "box", "hide_emitters": True},
+                     "sampler": "independent", "rfilter": "box", "hide_emitters": True,
+                     "shape": f"{CURVE_SHAPE} along the groom's polylines (afhfit.reference.mitsuba.polyline_bspline, "
+                              f"{POLYLINE_PIECES} pieces per segment)"},
         "bsdf": {"type": "hair", **bsdf},
         "hair": args.hair,
         "spp": args.spp,

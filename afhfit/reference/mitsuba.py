@@ -2,7 +2,7 @@
 
 The scene is the afhfit scene exactly (CONTRACT.md): Mitsuba's ``perspective`` sensor with
 ``to_world = look_at(origin, target, up)`` and ``fov_axis = "x"``, one ``directional`` emitter per
-image, the groom as a ``bsplinecurve`` shape through the groom's points. Mitsuba is imported
+image, the groom as a ``bsplinecurve`` shape along the groom's polylines. Mitsuba is imported
 inside the functions: it is an optional dependency.
 
 Why not ``linearcurve``, the polyline itself: Mitsuba 3.9.1's ``linearcurve`` leaves ``dp_du``
@@ -11,9 +11,13 @@ BSDF takes for the fibre's axis, is the fibre's only where the hit is on the fib
 and the fibre happens to lie in a plane with the frame's helper axis (measured: a fibre tilted
 0.3 rad gives a frame 6 degrees off at h = 0.7; a horizontal fibre's frame is perpendicular to
 it). ``bsplinecurve`` sets ``dp_du`` along the curve. Its control points are chosen so that the
-uniform cubic B-spline passes through every point of the groom (:func:`interpolating_bspline`):
-the rendered fibre is the polyline rounded at its joints, within a small fraction of a pixel of
-it for the bundled grooms.
+uniform cubic B-spline follows the polyline (:func:`polyline_bspline`): each segment is cut into
+POLYLINE_PIECES, and the B-spline passes through every cut (:func:`interpolating_bspline`), so it
+is straight along the segments but for the rounded joints. A B-spline through the groom's points
+alone bows away from the chords by a fibre's diameter (on the 100k wig: median 0.0029, 90th
+percentile 0.0055, diameter 0.004), outward on a convex head; the references then showed a
+different groom, its silhouette lit by a back light a pixel further out (afhfit's direct light
+under the `back` light 1.27x Mitsuba's, 0.96x against the polyline's own curves).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ BROWN_HAIR = {**BLOND_HAIR, "eumelanin": 1.3, "pheomelanin": 0.2}
 VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 
 CURVE_SHAPE = "bsplinecurve"  # not linearcurve: see the module docstring
+POLYLINE_PIECES = 4  # B-spline knots per polyline segment: the curve within ~0.1 diameter of it
 # Where curve files are cached, one per groom (named by a hash of its arrays).
 CURVE_CACHE = Path(tempfile.gettempdir()) / "afhfit-mitsuba-curves"
 
@@ -146,16 +151,36 @@ def interpolating_bspline(groom):
     return Groom(out[:, :3].astype(np.float32), np.maximum(out[:, 3], 0.0).astype(np.float32), offsets)
 
 
+def polyline_bspline(groom, pieces: int = POLYLINE_PIECES):
+    """Control points of uniform cubic B-splines that follow each strand's polyline: every segment
+    cut into ``pieces`` (the diameters alike), the B-spline through every cut."""
+    from ..groom.strands import Groom
+
+    counts = np.diff(groom.offsets)
+    is_start = np.ones(groom.n_points, bool)
+    is_start[groom.offsets[1:] - 1] = False  # a strand's last point starts no segment
+    start = np.flatnonzero(is_start)
+    u = (np.arange(pieces) / pieces)[None, :, None]
+    values = np.column_stack([groom.points, groom.diameters]).astype(np.float64)
+    cuts = ((1 - u) * values[start][:, None] + u * values[start + 1][:, None]).reshape(-1, 4)
+    # per strand: its segments' cuts, then its last point
+    strand_of_cut = np.repeat(np.repeat(np.arange(groom.n_strands), counts - 1), pieces)
+    order = np.argsort(np.concatenate([strand_of_cut, np.arange(groom.n_strands)]), kind="stable")
+    points = np.concatenate([cuts, values[groom.offsets[1:] - 1]])[order]
+    offsets = np.concatenate([[0], np.cumsum((counts - 1) * pieces + 1)])
+    return interpolating_bspline(Groom(points[:, :3].astype(np.float32), points[:, 3].astype(np.float32), offsets))
+
+
 def curve_file(groom, directory: Path | None = None) -> Path:
-    """The groom as a Mitsuba ``bsplinecurve`` text file through its points
-    (:func:`interpolating_bspline`), written once per groom and then reused."""
+    """The groom as a Mitsuba ``bsplinecurve`` text file that follows its polyline
+    (:func:`polyline_bspline`), written once per groom and then reused."""
     from ..groom.mitsuba import write_mitsuba_curves
 
     directory = Path(directory) if directory is not None else CURVE_CACHE
     directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"bspline-{groom_digest(groom)}.txt"
+    path = directory / f"polyline{POLYLINE_PIECES}-bspline-{groom_digest(groom)}.txt"
     if not path.exists():
-        write_mitsuba_curves(interpolating_bspline(groom), path)  # atomic: never half a file
+        write_mitsuba_curves(polyline_bspline(groom), path)  # atomic: never half a file
     return path
 
 
