@@ -2,7 +2,7 @@
 
 :func:`synthetic_prepared` fills an ``afhfit.render.PreparedScene`` with random but plausible
 values: a disc of hair pixels with two fragments each, a spread of fibre inclinations, azimuths
-and hair counts per light. The renderer's own ``render_linear`` shades it.
+and hair counts (in front and behind) per light. The renderer's own ``render_linear`` shades it.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ def synthetic_prepared(size: int = 24, lights: int = 3, seed: int = 0, per_pixel
     theta_i = np.stack([np.clip(theta_r * 0.3 + rng.uniform(-1.2, 1.2, count), -1.5, 1.5) for _ in range(lights)], 1)
     phi = np.stack([rng.uniform(-np.pi, np.pi, count) for _ in range(lights)], 1)
     hair_count = np.stack([np.where(rng.uniform(size=count) < 0.3, 0.0, rng.exponential(3.0, count)) for _ in range(lights)], 1)
+    hairs_behind = np.stack([rng.exponential(10.0, count) for _ in range(lights)], 1)
     strand_random = np.repeat(rng.uniform(size=count)[:, None], lights, 1)
     theta_r = np.repeat(theta_r[:, None], lights, 1)
-    geom = geometry(*(jnp.asarray(a, jnp.float32) for a in (theta_i, theta_r, phi, hair_count, strand_random)))
+    geom = geometry(*(jnp.asarray(a, jnp.float32) for a in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind)))
     alpha = np.zeros(size * size, np.float32)
     np.add.at(alpha, pixel, weight)
     return PreparedScene(

@@ -110,7 +110,45 @@ def test_semi_infinite_reflectance_is_the_layer_recursion_and_its_limits():
         assert float(ds.semi_infinite_reflectance(jnp.float64(0.2), jnp.float64(0.8), jnp.float64(0.0))) == pytest.approx(1.0, abs=3e-3)
         assert float(ds.semi_infinite_reflectance(jnp.float64(0.0), jnp.float64(1.0), jnp.float64(0.0))) == 0.0
     for absorbed in (0.0, 1e-9):
-        # a fibre passing 1 - r - absorbed on, turning r around (all of it in its front half)
-        grads = jax.grad(lambda r, a: ds.backscattering_attenuation(1.0 - a, 0.0, r, a), argnums=(0, 1))(
-            jnp.float32(0.1), jnp.float32(absorbed))
-        assert all(np.isfinite(np.asarray(g)) for g in grads)
+        for behind in (0.0, 0.5, 3.0, 1e4):
+            # a fibre passing 1 - r - absorbed on, turning r around (all of it in its front half)
+            grads = jax.grad(lambda r, a, m: ds.backscattering_attenuation(1.0 - a, 0.0, r, a, m), argnums=(0, 1, 2))(
+                jnp.float32(0.1), jnp.float32(absorbed), jnp.float32(behind))
+            assert all(np.isfinite(np.asarray(g)) for g in grads)
+
+
+@pytest.mark.parametrize("r, t", [(0.1, 0.6), (0.3, 0.5), (0.02, 0.9), (0.5, 0.1), (0.2, 0.8 - 1e-6)])
+def test_a_stack_of_m_fibres_is_the_layer_recursion_m_times(r, t):
+    """R_m in closed form against R_{k+1} = r + t^2 R_k / (1 - r R_k) from R_0 = 0, in float64 and
+    float32; 0 for no fibre, the semi-infinite R for many, m r / (1 + (m - 1) r) lossless."""
+    absorbed = 1.0 - r - t
+    with jax.enable_x64(True):
+        R = 0.0
+        for m in range(0, 41):
+            ours = float(ds.stack_reflectance(jnp.float64(r), jnp.float64(t), jnp.float64(absorbed), jnp.float64(m)))
+            assert ours == pytest.approx(R, rel=1e-9 if absorbed > 1e-5 else 1e-4, abs=1e-15)
+            R = r + t * t * R / (1 - r * R)
+        deep = float(ds.stack_reflectance(jnp.float64(r), jnp.float64(t), jnp.float64(absorbed), jnp.float64(1e4)))
+        assert deep == pytest.approx(float(ds.semi_infinite_reflectance(jnp.float64(r), jnp.float64(t), jnp.float64(absorbed))), rel=1e-6)
+    f32 = [float(ds.stack_reflectance(jnp.float32(r), jnp.float32(t), jnp.float32(absorbed), jnp.float32(m))) for m in (0.5, 2.0, 7.0)]
+    f64 = [float(ds.stack_reflectance(jnp.float64(r), jnp.float64(t), jnp.float64(absorbed), jnp.float64(m))) for m in (0.5, 2.0, 7.0)]
+    np.testing.assert_allclose(f32, f64, rtol=1e-4)
+
+
+def test_a_lossless_stack_returns_m_r_over_1_plus_m_minus_1_r():
+    r = 0.2
+    for m in (1.0, 2.0, 5.0, 30.0):
+        ours = float(ds.stack_reflectance(jnp.float32(r), jnp.float32(1 - r), jnp.float32(0.0), jnp.float32(m)))
+        assert ours == pytest.approx(m * r / (1 + (m - 1) * r), rel=2e-3)  # the absorption floor's share
+
+
+def test_backscattering_attenuation_grows_with_the_volume_behind_from_none_to_the_deep_one():
+    a_f, a_b, r, absorbed = 0.55, 0.15, 0.2, 0.3
+    values = [float(ds.backscattering_attenuation(a_f, a_b, r, absorbed, m)) for m in (0.0, 0.5, 1.0, 2.0, 5.0, 20.0, 1e4)]
+    assert values[0] == 0.0
+    # one fibre: its a_b, through the point's t, with the reflections between the two
+    assert values[2] == pytest.approx((a_f + a_b - r) * a_b / (1 - r * r), rel=1e-6)
+    assert all(b > a for a, b in zip(values, values[1:-1])) and values[-1] >= values[-2]
+    t = a_f + a_b - r
+    R = float(ds.semi_infinite_reflectance(r, t, absorbed))
+    assert values[-1] == pytest.approx(t * (a_b + a_f * R * t / (1 - r * R)) / (1 - r * R), rel=1e-5)

@@ -36,8 +36,9 @@ def wavy_groom(n_strands=1200, n_points=6, diameter=0.006, seed=0) -> Groom:
     return strands(roots[:, None] + s * down[:, None] + s**2 * bend[:, None], diameter)
 
 
-def brute_force_counts(groom: Groom, points, own, footprint: float, rays: int, rng) -> np.ndarray:
-    """Mean number of other strands crossed by ``rays`` rays toward the light, started at points
+def brute_force_counts(groom: Groom, points, own, footprint: float, rays: int, rng, behind=False) -> np.ndarray:
+    """Mean number of other strands crossed by ``rays`` rays toward the light (``behind``: away
+    from it), started at points
     spread uniformly over a ``footprint``-wide square across the light around each point.
 
     A ray parallel to the light is a point in light space (u, v); it crosses a fibre where its
@@ -56,7 +57,8 @@ def brute_force_counts(groom: Groom, points, own, footprint: float, rays: int, r
         closest = a[None, :, :2] + s[..., None] * ab[None]
         distance = np.linalg.norm(origins[:, None, :] - closest, axis=2)
         depth = a[None, :, 2] + s * (b[None, :, 2] - a[None, :, 2])
-        hit = (distance <= 0.5 * (d0 + s * (d1 - d0))) & (depth < q[f, 2]) & (strand != own[f])[None]
+        side = (depth > q[f, 2]) if behind else (depth < q[f, 2])
+        hit = (distance <= 0.5 * (d0 + s * (d1 - d0))) & side & (strand != own[f])[None]
         counts[f] = hit.reshape(rays, -1, n_points_per_strand).any(axis=2).sum(axis=1).mean()
     return counts
 
@@ -69,8 +71,8 @@ def test_a_lone_fibre_does_not_shadow_itself():
         axis = direction / np.linalg.norm(direction)
         groom = strands(np.linspace(-0.5, 0.5, 9)[None, :, None] * axis, 0.004)
         position, tangent, _ = points_on(groom, 100, rng)
-        counts = hair_counts(groom, LIGHT, 64, position, tangent, np.full(100, 0.004))
-        assert counts.mean() < 0.02 and counts.max() < 0.15, (counts.mean(), counts.max())
+        for counts in hair_counts(groom, LIGHT, 64, position, tangent, np.full(100, 0.004)):  # in front, behind
+            assert counts.mean() < 0.02 and counts.max() < 0.15, (counts.mean(), counts.max())
 
 
 def test_a_sheet_of_fibres_hides_its_coverage_fraction():
@@ -83,21 +85,23 @@ def test_a_sheet_of_fibres_hides_its_coverage_fraction():
     t = np.linspace(0.2, 0.8, 30)[:, None]
     position = np.array([-0.3, -0.3, -0.2]) + t * np.array([0.6, 0.6, 0.0])
     tangent = np.broadcast_to(np.array([1.0, 1.0, 0.0]) / np.sqrt(2), position.shape)
-    counts = hair_counts(groom, light, 32, position, tangent, np.full(30, 0.004))
+    counts, behind = hair_counts(groom, light, 32, position, tangent, np.full(30, 0.004))
+    assert behind.max() < 0.05  # nothing beyond the last fibre
     # a cell holds 3 or 4 of the fibres (3.15 on average): single lookups alias, their mean does not
     assert counts.mean() == pytest.approx(0.4, rel=0.05)
     assert np.all((counts > 0.3) & (counts < 0.55))
 
 
-def test_counts_match_brute_force_ray_counting():
+@pytest.mark.parametrize("behind", [False, True])
+def test_counts_match_brute_force_ray_counting(behind):
     rng = np.random.default_rng(1)
     groom = wavy_groom()
     resolution = 64
     position, tangent, own = points_on(groom, 60, rng)
-    counts = hair_counts(groom, LIGHT, resolution, position, tangent, np.full(60, 0.006))
+    counts = hair_counts(groom, LIGHT, resolution, position, tangent, np.full(60, 0.006))[int(behind)]
     # the grid estimates the mean over a cell-wide bundle of rays, so that is what is counted
     cell = grid_layout(groom, LIGHT, resolution).cell
-    truth = brute_force_counts(groom, position, own, footprint=cell, rays=128, rng=rng)
+    truth = brute_force_counts(groom, position, own, footprint=cell, rays=128, rng=rng, behind=behind)
     relative_error = np.abs(counts - truth).sum() / truth.sum()
     assert truth.mean() > 2.0  # deep enough to mean something
     assert relative_error <= 0.10, relative_error

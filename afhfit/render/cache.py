@@ -109,8 +109,9 @@ class Cache:
                          **{name: getattr(frags, name) for name in FRAGMENT_FIELDS})
 
     def load_counts(self, key: str) -> np.ndarray | None:
+        """One light's (2, F) hair counts: in front of each fragment (0: lit), and behind it."""
         data = self.load_arrays("counts", key, require=("counts",))
-        return None if data is None else data["counts"]
+        return None if data is None or data["counts"].ndim != 2 else data["counts"]
 
     def save_counts(self, key: str, counts: np.ndarray) -> None:
         self.save_arrays("counts", key, counts=counts)

@@ -35,7 +35,7 @@ def _inclination(along, perp):
 
 
 @jax.jit
-def _shading_geometry(tangent, to_camera, to_lights, hair_count, strand_random) -> ShadingGeometry:
+def _shading_geometry(tangent, to_camera, to_lights, hair_count, hairs_behind, strand_random) -> ShadingGeometry:
     """The geometry of (F, 3) unit tangents and directions to the camera under (L, 3) unit
     directions toward the lights: theta_i, phi (F, L), theta_r (F, 1), and their trigonometry."""
     t = tangent[:, None, :]
@@ -50,20 +50,22 @@ def _shading_geometry(tangent, to_camera, to_lights, hair_count, strand_random) 
         phi=jnp.where(phi <= -jnp.pi, jnp.pi, phi),
         hair_count=hair_count,
         strand_random=strand_random,
+        hairs_behind=hairs_behind,
     )
 
 
 def shading_geometry(tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.ndarray,
-                     hair_count: np.ndarray, strand_id: np.ndarray) -> ShadingGeometry:
+                     hair_count: np.ndarray, hairs_behind: np.ndarray, strand_id: np.ndarray) -> ShadingGeometry:
     """The :class:`ShadingGeometry` of F fragments under L lights, as float32 numpy arrays.
 
     ``tangent``, ``to_camera``: (F, 3) unit; ``to_lights``: (L, 3) unit, toward each light;
-    ``hair_count``: (F, L). theta_i, phi, hair_count are (F, L); theta_r and strand_random (F, 1).
+    ``hair_count``, ``hairs_behind``: (F, L), the fibres in front of each fragment and beyond it
+    along each light. theta_i, phi and the counts are (F, L); theta_r and strand_random (F, 1).
     """
     count = len(tangent)
     rows = size_class(count)
     padded = _shading_geometry(
         padded_rows(tangent, rows), padded_rows(to_camera, rows), jnp.asarray(np.reshape(to_lights, (-1, 3)), jnp.float32),
-        padded_rows(hair_count, rows), padded_rows(strand_random(strand_id)[:, None], rows),
+        padded_rows(hair_count, rows), padded_rows(hairs_behind, rows), padded_rows(strand_random(strand_id)[:, None], rows),
     )
     return jax.tree.map(lambda leaf: np.asarray(leaf)[:count], padded)

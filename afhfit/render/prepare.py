@@ -1,7 +1,7 @@
 """Everything about a scene that does not depend on the shading controls, computed once and cached.
 
 prepare_scene: groom -> fragments (visibility and coverage, fragments.py) -> per light the fibres
-between each fragment and the light (shadows.py) -> shading angles (geometry.py), placed on the
+between each fragment and the light, and behind it (shadow_rays.py, shadows.py) -> shading angles (geometry.py), placed on the
 local JAX devices with the fragment axis sharded. The fragments and each light's hair counts are
 cached on disk (cache.py: npz under $AFHFIT_CACHE, default ~/.cache/afhfit), keyed by everything they
 depend on: camera, groom (settings and file, or the arrays themselves), render settings, the
@@ -116,14 +116,14 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
             segment = own_segments(g, frags.position, frags.strand_id)
 
             def counts_toward(j):
-                # one light-space layout and one culling serve the grid and the shadow rays
+                # one light-space layout serves the grid (of the whole groom: the counts behind
+                # need it) and the culling of the shadow rays' fibres
                 layout = grid_layout(g, lights[j].direction, settings.shadow_resolution)
-                in_front = segments_in_front(g, layout, frags.position)
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
-                grid = built if built is not None else build_grid(g, layout, in_front)
-                count = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_directly(g, lights[j].direction, seen, segment, in_front)
-                return hairs_in_the_way(lit, count)
+                grid = built if built is not None else build_grid(g, layout)
+                in_front, behind = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
+                lit = lit_directly(g, lights[j].direction, seen, segment, segments_in_front(g, layout, frags.position))
+                return np.stack([hairs_in_the_way(lit, in_front), behind])
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
                 for j, count in zip(missing, pool.map(counts_toward, missing)):
@@ -137,9 +137,9 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
 
     start = time.perf_counter()
     to_lights = -np.stack([light.direction for light in lights])
+    per_light = np.stack(counts, axis=-1) if counts else np.zeros((2, len(frags.weight), 0))  # (2, F, L)
     geometry = shading_geometry(frags.tangent, direction_to_camera(scene.camera, frags.position), to_lights,
-                                np.stack(counts, axis=1) if counts else np.zeros((len(frags.weight), 0)),
-                                frags.strand_id)
+                                per_light[0], per_light[1], frags.strand_id)
     timings["angles_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
 

@@ -12,13 +12,18 @@ crossing's middle. A cumulative sum along depth gives, per column, the fibres in
 every bin boundary; a point's count interpolates it bilinearly across the light between column
 centres and linearly inside its depth bin.
 
+The same columns give the fibres *behind* a point, away from the light: the column's total
+less the count in front (Dual Scattering's backscattering comes from that volume, which in a sparse
+groom is a fibre or two, not the semi-infinite stack of the model).
+
 The fragment's own fibre must not count. Modelled as a straight line through the fragment, its
 share of the lookup is computed as the grid holds it (d/h per cell of projected length crossed,
 in the bin of the crossing's middle, read with the same bilinear and in-bin weights) and
 subtracted; the count is clamped at zero.
 
-Only what a lookup reads is deposited: segments lying, whole, deeper than every lookup point
-around their columns are left out (they cannot be between any of those points and the light).
+Only what a lookup reads is deposited where only the counts in front are wanted: segments
+lying, whole, deeper than every lookup point around their columns are left out (they cannot be
+between any of those points and the light); the counts behind need the whole groom.
 """
 
 from __future__ import annotations
@@ -215,31 +220,37 @@ def shadow_grid(groom: Groom, direction: np.ndarray, resolution: int, lookup_pos
 
 
 def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: np.ndarray,
-                tangent: np.ndarray, diameter: np.ndarray, grid: ShadowGrid | None = None) -> np.ndarray:
-    """Fibres between each point and the light travelling along ``direction``, each point's own
-    fibre (through it with ``tangent`` and ``diameter``) excluded; (F,) float32, >= 0. ``grid``:
-    that light's :func:`shadow_grid`, if already built."""
-    grid = grid if grid is not None else shadow_grid(groom, direction, resolution, position)
+                tangent: np.ndarray, diameter: np.ndarray, grid: ShadowGrid | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Fibres between each point and the light travelling along ``direction``, and behind it (away
+    from the light), each point's own fibre (through it with ``tangent`` and ``diameter``)
+    excluded; two (F,) float32, >= 0. ``grid``: that light's :func:`shadow_grid` of the whole
+    groom, if already built."""
+    grid = grid if grid is not None else shadow_grid(groom, direction, resolution)
     return look_up_counts(grid, grid.layout.grid_coordinates(position).T, tangent, diameter)
 
 
-def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diameter: np.ndarray) -> np.ndarray:
-    """The grid's count at grid coordinates ``g`` (F, 3) minus the own fibre's share, clamped at 0.
+def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diameter: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's counts in front of and behind grid coordinates ``g`` (F, 3), less the own
+    fibre's share, clamped at 0.
 
-    count = sum over the 4 columns c around g of bilinear weight_c ((1 - f) in_front_c[k]
-    + f in_front_c[k + 1] - own_c), with k the bin holding g and f its fraction in it. The own
-    fibre is the straight line g + s t_cells (s: world length, |s| <= OWN_EXTENT h), which the grid
-    holds as it holds every fibre: d / h per cell of projected length (sin(angle to the light) per
-    unit s) crossed in a column, in the bin of the crossing's middle. So own_c = d / h * sin / h *
-    (s_out - s_in) * w, with [s_in, s_out] the line's stretch inside column c and w = 1, f or 0
-    as the bin of its middle is before, equal to or after k.
+    in front = sum over the 4 columns c around g of bilinear weight_c ((1 - f) in_front_c[k]
+    + f in_front_c[k + 1] - own_c), with k the bin holding g and f its fraction in it; behind =
+    the same sum of (in_front_c[n_z] - (1 - f) in_front_c[k] - f in_front_c[k + 1] - own'_c), the
+    column's total less what is in front. The own fibre is the straight line g + s t_cells (s:
+    world length, |s| <= OWN_EXTENT h), which the grid holds as it holds every fibre: d / h per cell
+    of projected length (sin(angle to the light) per unit s) crossed in a column, in the bin of the
+    crossing's middle. So own_c = d / h * sin / h * (s_out - s_in) * w, with [s_in, s_out] the
+    line's stretch inside column c and w = 1, f or 0 as the bin of its middle is before, equal to
+    or after k (own'_c: 1 - w). The counts behind are only whole where the grid holds every
+    segment (``build_grid`` without ``first``).
     """
     layout = grid.layout
     t_light = _rotate(tangent, layout.frame, np.zeros(3), np.ones(3)).T
     count, rows = len(g), size_class(len(g))
     counts = _look_up(jnp.asarray(grid.in_front), padded_rows(g, rows), padded_rows(t_light, rows), padded_rows(diameter, rows),
                       jnp.asarray([layout.cell, layout.cell, layout.bin], jnp.float32), jnp.asarray(layout.shape, jnp.int32))
-    return np.asarray(counts)[:count]
+    in_front, behind = np.asarray(counts)[:, :count]
+    return in_front, behind
 
 
 @jax.jit
@@ -259,6 +270,7 @@ def _look_up(in_front, g, t_light, diameter, scale, shape):
     columns_v = [_interval_where(g[:, 1], t_cells[:, 1], corner_v + b, corner_v + b + 1.0) for b in (0, 1)]
     ki = k.astype(jnp.int32)
     count = jnp.zeros(g.shape[0], jnp.float32)
+    behind = jnp.zeros(g.shape[0], jnp.float32)
     for a in (0, 1):
         for b in (0, 1):
             cu, cv = corner_u + a, corner_v + b
@@ -271,8 +283,10 @@ def _look_up(in_front, g, t_light, diameter, scale, shape):
             middle_bin = jnp.floor(g[:, 2] + 0.5 * (s_in + s_out) * t_cells[:, 2])
             share = jnp.where(middle_bin < k, 1.0, jnp.where(middle_bin == k, in_bin, 0.0))
             own = own_scale * (s_out - s_in) * share
+            own_behind = own_scale * (s_out - s_in) * (1.0 - share)
             count += jnp.where(inside, weight * (looked_up - own), 0.0)
-    return jnp.maximum(count, 0.0)
+            behind += jnp.where(inside, weight * (in_front[n_z, iu, iv] - looked_up - own_behind), 0.0)
+    return jnp.maximum(jnp.stack([count, behind]), 0.0)
 
 
 def _interval_where(x0, rate, lo, hi):

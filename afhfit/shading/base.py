@@ -31,6 +31,9 @@ from .lobes import inverse_cos2
 jax.config.update("jax_default_matmul_precision", "highest")
 
 
+DEEP_VOLUME = 1e4  # fibres behind a point that make the volume beneath it semi-infinite to the light
+
+
 class ShadingGeometry(eqx.Module):
     """Everything a shader needs at a (fragment, light) pair; broadcastable arrays.
 
@@ -43,19 +46,23 @@ class ShadingGeometry(eqx.Module):
     theta_r: Float[Array, "..."]
     phi: Float[Array, "..."]
     hair_count: Float[Array, "..."]  # fibres between the point and the light (0: lit directly)
+    hairs_behind: Float[Array, "..."]  # fibres beyond the point along the light (DEEP_VOLUME: the model's)
     strand_random: Float[Array, "..."]  # uniform in [0, 1), fixed per strand (glint angles)
     cos_theta_i: Float[Array, "..."]
     inverse_cos2_theta_d: Float[Array, "..."]  # 1 / cos^2(theta_d), floored (lobes.inverse_cos2)
     cos_half_phi: Float[Array, "..."]  # max(cos(phi / 2), 0): float32 pi exceeds pi
 
 
-def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5) -> ShadingGeometry:
-    """A :class:`ShadingGeometry` from array-likes (defaults: lit directly, middle glint angle)."""
-    theta_i, theta_r, phi, hair_count, strand_random = (
-        jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random)
+def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None) -> ShadingGeometry:
+    """A :class:`ShadingGeometry` from array-likes (defaults: lit directly, middle glint angle,
+    a volume of fibres beneath as deep as Dual Scattering's semi-infinite one)."""
+    hairs_behind = DEEP_VOLUME if hairs_behind is None else hairs_behind
+    theta_i, theta_r, phi, hair_count, strand_random, hairs_behind = (
+        jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind)
     )
     return ShadingGeometry(
-        theta_i, theta_r, phi, hair_count, strand_random,
+        theta_i=theta_i, theta_r=theta_r, phi=phi, hair_count=hair_count, hairs_behind=hairs_behind,
+        strand_random=strand_random,
         cos_theta_i=jnp.cos(theta_i),
         inverse_cos2_theta_d=inverse_cos2(0.5 * (theta_r - theta_i)),
         cos_half_phi=jnp.maximum(jnp.cos(0.5 * phi), 0.0),

@@ -23,8 +23,9 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
   a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
 - (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
   the shader (no cancellation as absorption goes to zero) and floored at DENOMINATOR_FLOOR;
-- the backscattering attenuation A_b is not Zinke et al.'s A_1 + A_3 but the light a semi-infinite
-  volume of fibres, entered between the fibres, returns to the point in a two-stream model whose
+- the backscattering attenuation A_b is not Zinke et al.'s A_1 + A_3 but the light the volume of
+  fibres behind the point (as many as the renderer counts there, not a semi-infinite stack),
+  entered between the fibres, returns to the point in a two-stream model whose
   turning-around fraction is that of *diffuse* light (semi_infinite_reflectance and
   backscattering_attenuation, why there). Zinke et al.'s series is the same model with the
   turning-around fraction of the light's own direction, a_b, entered through the point's fibre:
@@ -90,7 +91,8 @@ class DualScatteringTable(eqx.Module):
     a_f: Float[Array, "T 3"]  # average forward attenuation
     a_b: Float[Array, "T 3"]  # average backward attenuation
     beta_f2: Float[Array, "T 3"]  # average forward variance
-    A_b: Float[Array, "T 3"]  # average backscattering attenuation
+    reversal: Float[Array, "T 3"]  # what a fibre turns around of diffuse light (LobeEnergies.reversal)
+    absorbed: Float[Array, "T 3"]  # 1 - a_f - a_b, without cancellation
     delta_b: Float[Array, "T 3"]  # average backscattering shift
     sigma_b2: Float[Array, "T 3"]  # average backscattering variance
 
@@ -119,13 +121,12 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
     one_minus_a_f = a_b + energies.absorbed
     d = jnp.maximum(one_minus_a_f * (1.0 + a_f), DENOMINATOR_FLOOR)  # 1 - a_f^2
     a_f2, a_b2 = a_f**2, a_b**2
-    A_b = backscattering_attenuation(a_f, a_b, jnp.sum(energies.reversal, axis=1), energies.absorbed)
     delta_b = alpha_b * (1.0 - 2.0 * a_b2 / d**2) + alpha_f * (2.0 * d**2 + 4.0 * a_f2 * a_b2) / d**3
     delta_b = jnp.clip(delta_b, -math.pi / 2, math.pi / 2)  # a longitudinal angle, whatever d is
     spread_1 = jnp.sqrt(2.0 * beta_f2 + beta_b2)
     spread_3 = jnp.sqrt(2.0 * beta_f2 + 3.0 * beta_b2)
     sigma_b = (1.0 + DENSITY_BACK * a_f2) * (spread_1 + a_b2 * spread_3) / (1.0 + a_b2)  # a_b cancelled
-    return DualScatteringTable(a_f, a_b, beta_f2, A_b, delta_b, sigma_b**2)
+    return DualScatteringTable(a_f, a_b, beta_f2, jnp.sum(energies.reversal, axis=1), energies.absorbed, delta_b, sigma_b**2)
 
 
 def semi_infinite_reflectance(r, t, absorbed):
@@ -149,26 +150,54 @@ def semi_infinite_reflectance(r, t, absorbed):
     return 2.0 * r / (b + jnp.sqrt(jnp.maximum(discriminant, ABSORPTION_FLOOR**2)))  # finite slope at t = 1
 
 
-def backscattering_attenuation(a_f, a_b, reversal, absorbed):
-    """A_b: the light a lit point's hair volume returns to it from beneath, per unit arriving.
+def stack_reflectance(r, t, absorbed, layers):
+    """R_m, the share of diffuse light a stack of m = ``layers`` fibres (real, >= 0) sends back,
+    each turning r around, passing t on and absorbing the rest: the layer recursion R_{m+1} =
+    r + t^2 R_m / (1 - r R_m) from R_0 = 0 is a Moebius map with fixed points R and 1 / R (R =
+    semi_infinite_reflectance), multiplying (R_m - R) / (R_m - 1/R) by kappa = t^2 / (1 - r R)^2
+    per layer, so
+
+        R_m = R (1 - kappa^m) / (1 - R^2 kappa^m),
+
+    with 1 - kappa^m = -expm1(m log kappa) (exact for thin stacks, and lossless ones with
+    ABSORPTION_FLOOR: R_m = m r / (1 + (m - 1) r) there), R_0 = 0 and R_m -> R as m grows."""
+    R = semi_infinite_reflectance(r, t, absorbed)
+    log_kappa = 2.0 * (jnp.log(jnp.maximum(t, 1e-30)) - jnp.log1p(-r * R))  # t = 0: kappa^m = 0 for m > 0
+    unreturned = -jnp.expm1(layers * log_kappa)  # 1 - kappa^m
+    return R * unreturned / ((1.0 - R) * (1.0 + R) + R * R * unreturned)
+
+
+def backscattering_attenuation(a_f, a_b, reversal, absorbed, hairs_behind):
+    """A_b: the light a lit point's hair volume returns to it from beneath, per unit arriving; the
+    volume is the m = ``hairs_behind`` fibres beyond the point along the light.
 
     The light enters the volume between the fibres, not through the point's own (a fibre's width
     of shadow is nothing to a diffusion several fibres wide), and meets its first fibre collimated:
-    that one sends a_b back and a_f on, diffuse from then on, to the volume beneath (R =
-    semi_infinite_reflectance for r = reversal, t = a_f + a_b - r), which returns it through the
-    first layer: R_collimated = a_b + a_f R t / (1 - r R). The point's fibre passes t of what
-    arrives from below on toward the light's side, with the reflections between it and the volume:
-    A_b = t R_collimated / (1 - r R). Lossless, A_b = 1: all the light comes back.
+    that one sends a_b back and a_f on, diffuse from then on, to the m - 1 fibres beneath (R_{m-1}
+    = stack_reflectance for r = reversal, t = a_f + a_b - r), which return it through the first:
+    R_collimated = a_b + a_f R_{m-1} t / (1 - r R_{m-1}). The point's fibre passes t of what arrives
+    from below on toward the light's side, with the reflections between it and the m fibres:
+    A_b = t R_collimated / (1 - r R_m), times m for m < 1 (the share of columns holding a fibre).
+    Lossless and deep, A_b = 1: all the light comes back; with nothing beneath, none.
 
-    Zinke et al. send the light through the point's fibre first (A_1 + A_3 is, with r = a_b, the
-    one- and three-reversal part of a_f (R_inf - a_b)): measured against Mitsuba (research shader at
-    the references' material), the brown wig's multiple scattering under the light beside the
-    camera was then 0.60x Mitsuba's, 1.05x between the fibres (blond 1.16x and 1.22x)."""
+    Zinke et al.'s volume is semi-infinite everywhere (m -> infinity here). Measured against
+    Mitsuba (research shader at the references' material): on a sparse wig whose lit fibres have a
+    fibre or two behind them, the semi-infinite volume put the multiple scattering under lights
+    beside the camera at 1.9-2.9x Mitsuba's. And Zinke et al. send the light through the point's
+    fibre first (A_1 + A_3 is, with r = a_b, the one- and three-reversal part of a_f (R_inf - a_b)):
+    on the dense brown wig the multiple scattering under the light beside the camera was then
+    0.60x Mitsuba's, 1.05x between the fibres (blond 1.16x and 1.22x)."""
     r = reversal
     t = jnp.maximum(a_f + a_b - r, 0.0)  # what keeps going: int E(phi) |phi| / pi dphi >= 0
-    R = semi_infinite_reflectance(r, t, absorbed)
-    returned_between_fibres = a_b + a_f * R * t / (1.0 - r * R)
-    return t * returned_between_fibres / (1.0 - r * R)
+    beneath_first = stack_reflectance(r, t, absorbed, jnp.maximum(hairs_behind - 1.0, 0.0))
+    returned_between_fibres = a_b + a_f * beneath_first * t / (1.0 - r * beneath_first)
+    beneath_point = stack_reflectance(r, t, absorbed, hairs_behind)
+    return jnp.minimum(hairs_behind, 1.0) * t * returned_between_fibres / (1.0 - r * beneath_point)
+
+
+def backscattering_attenuation_at(at: DualScatteringTable, hairs_behind):
+    """A_b from a table looked up at the points (:func:`lookup`), for their ``hairs_behind``."""
+    return backscattering_attenuation(at.a_f, at.a_b, at.reversal, at.absorbed, hairs_behind)
 
 
 def lookup(tables, theta_i):
