@@ -151,11 +151,11 @@ def semi_infinite_reflectance(r, t, absorbed):
 
 
 def stack_reflectance(r, t, absorbed, layers):
-    """R_m, the share of diffuse light a stack of m = ``layers`` fibres (real, >= 0) sends back,
-    each turning r around, passing t on and absorbing the rest: the layer recursion R_{m+1} =
-    r + t^2 R_m / (1 - r R_m) from R_0 = 0 is a Moebius map with fixed points R and 1 / R (R =
-    semi_infinite_reflectance), multiplying (R_m - R) / (R_m - 1/R) by kappa = t^2 / (1 - r R)^2
-    per layer, so
+    """R_m, the share of diffuse light a stack of m = ``layers`` fibres (real, >= 0; a tuple of
+    them gives a tuple) sends back, each turning r around, passing t on and absorbing the rest:
+    the layer recursion R_{m+1} = r + t^2 R_m / (1 - r R_m) from R_0 = 0 is a Moebius map with
+    fixed points R and 1 / R (R = semi_infinite_reflectance), multiplying (R_m - R) / (R_m - 1/R)
+    by kappa = t^2 / (1 - r R)^2 per layer, so
 
         R_m = R (1 - kappa^m) / (1 - R^2 kappa^m),
 
@@ -163,8 +163,13 @@ def stack_reflectance(r, t, absorbed, layers):
     ABSORPTION_FLOOR: R_m = m r / (1 + (m - 1) r) there), R_0 = 0 and R_m -> R as m grows."""
     R = semi_infinite_reflectance(r, t, absorbed)
     log_kappa = 2.0 * (jnp.log(jnp.maximum(t, 1e-30)) - jnp.log1p(-r * R))  # t = 0: kappa^m = 0 for m > 0
-    unreturned = -jnp.expm1(layers * log_kappa)  # 1 - kappa^m
-    return R * unreturned / ((1.0 - R) * (1.0 + R) + R * R * unreturned)
+    not_reflected = (1.0 - R) * (1.0 + R)
+
+    def of(m):
+        unreturned = -jnp.expm1(m * log_kappa)  # 1 - kappa^m
+        return R * unreturned / (not_reflected + R * R * unreturned)
+
+    return tuple(of(m) for m in layers) if isinstance(layers, tuple) else of(layers)
 
 
 def backscattering_attenuation(a_f, a_b, reversal, absorbed, hairs_behind):
@@ -189,9 +194,8 @@ def backscattering_attenuation(a_f, a_b, reversal, absorbed, hairs_behind):
     0.60x Mitsuba's, 1.05x between the fibres (blond 1.16x and 1.22x)."""
     r = reversal
     t = jnp.maximum(a_f + a_b - r, 0.0)  # what keeps going: int E(phi) |phi| / pi dphi >= 0
-    beneath_first = stack_reflectance(r, t, absorbed, jnp.maximum(hairs_behind - 1.0, 0.0))
+    beneath_first, beneath_point = stack_reflectance(r, t, absorbed, (jnp.maximum(hairs_behind - 1.0, 0.0), hairs_behind))
     returned_between_fibres = a_b + a_f * beneath_first * t / (1.0 - r * beneath_first)
-    beneath_point = stack_reflectance(r, t, absorbed, hairs_behind)
     return jnp.minimum(hairs_behind, 1.0) * t * returned_between_fibres / (1.0 - r * beneath_point)
 
 
