@@ -493,7 +493,12 @@ def composite(cell: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarr
     mine = np.bitwise_count(mask)
     free = np.where(mine > 0, np.bitwise_count(mask & ~covered_before) / np.maximum(mine, 1),
                     np.bitwise_count(~covered_before) / MASK_SIDE**2)
-    return alpha * free
+    weight = alpha * free
+    # the areas are exact and the masks sampled, so a cell's weights may add up to a little more
+    # than the cell: scaled back to it, coverage never exceeds 1
+    starts = _run_starts(cell)
+    total = np.add.reduceat(weight, starts) if len(starts) else weight[:0]
+    return weight / np.repeat(np.maximum(total, 1.0), np.diff(np.append(starts, len(cell))))
 
 
 def masks_in_front(cell: np.ndarray, mask: np.ndarray) -> np.ndarray:
