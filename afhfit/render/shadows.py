@@ -109,8 +109,8 @@ def segment_starts(groom: Groom) -> np.ndarray:
 def segments_in_front(groom: Groom, layout: GridLayout, lookup_positions: np.ndarray) -> np.ndarray:
     """The first points (as :func:`segment_starts`) of the segments that can lie between a point
     of ``lookup_positions`` (F, 3) and the light: all but those deeper, whole, than every lookup
-    around their columns (:func:`beyond_lookups`). The grid deposits only these, and they are
-    the only fibres a shadow ray from those points can meet."""
+    around their columns (:func:`beyond_lookups`). They are the only fibres a shadow ray from
+    those points can meet (a grid of only these counts nothing behind the points)."""
     points = layout.grid_coordinates(groom.points)
     first = segment_starts(groom)
     deepest = deepest_lookup_bins(layout.grid_coordinates(lookup_positions).T, layout.shape)
