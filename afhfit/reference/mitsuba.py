@@ -155,11 +155,10 @@ def polyline_bspline(groom, pieces: int = POLYLINE_PIECES):
     """Control points of uniform cubic B-splines that follow each strand's polyline: every segment
     cut into ``pieces`` (the diameters alike), the B-spline through every cut."""
     from ..groom.strands import Groom
+    from ..render.shadows import segment_starts
 
     counts = np.diff(groom.offsets)
-    is_start = np.ones(groom.n_points, bool)
-    is_start[groom.offsets[1:] - 1] = False  # a strand's last point starts no segment
-    start = np.flatnonzero(is_start)
+    start = segment_starts(groom)
     u = (np.arange(pieces) / pieces)[None, :, None]
     values = np.column_stack([groom.points, groom.diameters]).astype(np.float64)
     cuts = ((1 - u) * values[start][:, None] + u * values[start + 1][:, None]).reshape(-1, 4)

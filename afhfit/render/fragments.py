@@ -312,9 +312,8 @@ def coverage_mask(col, lo, hi, bot_lo, bot_hi, top_lo, top_hi, steep) -> np.ndar
         bot, top = bot_lo + (bot_hi - bot_lo) * f, top_lo + (top_hi - top_lo) * f
         for j in range(MASK_SIDE):
             v = np.float32((j + 0.5) / MASK_SIDE)
-            covered = inside & (bot <= v) & (v < top)
-            bit = np.where(steep, i * MASK_SIDE + j, j * MASK_SIDE + i).astype(np.uint16)
-            mask |= covered.astype(np.uint16) << bit
+            covered = (inside & (bot <= v) & (v < top)).astype(np.uint16)
+            mask |= np.where(steep, covered << (i * MASK_SIDE + j), covered << (j * MASK_SIDE + i)).astype(np.uint16)
     return mask
 
 
