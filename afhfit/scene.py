@@ -85,7 +85,7 @@ class PhotoSettings:
     background: str | tuple[float, float, float] | None = None  # None: OUTSIDE_MATTE, black over alpha
     exposure: float = 1.0
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    saturation: float = 0.98  # encoded values at or above it, in any channel: clipped, not compared
+    saturation: float = 0.98  # encoded values at or above it, in any channel: clipped: fitted as lower bounds, not scored
 
     @property
     def gain(self) -> np.ndarray:

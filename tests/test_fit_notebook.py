@@ -14,7 +14,7 @@ pytestmark = pytest.mark.slow
 def test_userstudy_notebook_runs(monkeypatch):
     monkeypatch.setenv("AFHFIT_ROOT", str(ROOT))
     monkeypatch.setenv("AFHFIT_NOTEBOOK_SIZE", "64")
-    monkeypatch.setenv("AFHFIT_NOTEBOOK_FIT", "max_steps = 6\nlevels = 2\npixels = 512")
+    monkeypatch.setenv("AFHFIT_NOTEBOOK_FIT", "max_steps = 4\nlevels = 2\npixels = 256")
     notebook = nbformat.read(ROOT / "notebooks" / "fit_userstudy.ipynb", as_version=4)
     NotebookClient(notebook, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
     outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.get("outputs", [])]

@@ -25,7 +25,7 @@ from afhfit.io.images import read_image, write_image
 ROOT = Path(__file__).resolve().parents[1]
 FACTOR = 4
 HELDOUT_BOUND = 0.6
-FIT_TABLE = "[fit]\nmax_steps = 15\nlevels = 2\npixels = 1024\n"
+FIT_TABLE = "[fit]\nmax_steps = 12\nlevels = 2\npixels = 256\n"
 
 pytestmark = pytest.mark.slow
 

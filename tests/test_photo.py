@@ -75,6 +75,32 @@ def test_clipped_highlights_are_not_compared():
     assert np.max(np.abs(compared)) > 0.1
 
 
+def test_clipped_pixels_are_lower_bounds():
+    """A clipped pixel says "at least this bright": a render as bright or brighter there costs
+    nothing, a darker one does, and the one-sided residual's slope is the written Jacobian's."""
+    gain = [4.0, 3.0, 2.5]
+    split = photo_split(afc.params_from_values(TRUTH, "truth"), gain, [0.05, 0.05, 0.05])
+    data = split_residual_data(split, FitSettings(levels=2, pixels=0))
+    bound = np.concatenate([np.asarray(level.lower_bound) for level in data.levels])
+    assert bound.any() and not bound.all()
+    truth = afc.params_from_values(TRUTH, "truth")
+    images = np.asarray(render_images(shader_for("afc", truth), truth, split.prepared))
+    for scale, bound_residual in ((1.5, "zero"), (0.5, "negative")):
+        residual = np.asarray(pyramid_residuals(jnp.asarray(images * scale), data, jnp.ones(2)))
+        assert np.all(residual[bound] <= 0.0)
+        if bound_residual == "zero":
+            assert np.all(residual[bound] == 0.0) and np.any(residual[~bound] > 0.1)
+        else:
+            assert np.mean(residual[bound] < -0.1) > 0.5
+    # d/ds of the residuals of s * images: the written Jacobian is zero where a bound is met
+    flat = jnp.asarray(images.reshape(images.shape[0], -1, 3, 1))
+    for scale in (0.5, 1.5):
+        written = np.asarray(pyramid_jacobian(jnp.asarray(images * scale), flat, data, jnp.ones(2)))[:, 0]
+        autodiff = np.asarray(jax.jacfwd(lambda s: pyramid_residuals(jnp.asarray(images) * s, data, jnp.ones(2)))(scale))
+        np.testing.assert_allclose(written, autodiff, rtol=1e-4, atol=1e-6)
+        assert np.all(written[bound] == 0.0) == (scale > 1)
+
+
 def test_the_backdrop_is_composited_at_the_hair_s_edges():
     background = [0.3, 0.25, 0.2]
     split = photo_split(afc.params_from_values(TRUTH, "truth"), [0.5, 0.45, 0.6], background, saturation=2.0)  # nothing clips

@@ -11,7 +11,7 @@ UP = np.array([[0.0, 1.0, 0.0]])  # the fibre's tangent
 def angles(to_light, to_camera, tangent=UP):
     to_light = np.asarray(to_light, float) / np.linalg.norm(to_light)
     to_camera = np.asarray(to_camera, float) / np.linalg.norm(to_camera)
-    geom = shading_geometry(tangent, to_camera[None], to_light[None], np.zeros((1, 1)), np.zeros(1, int))
+    geom = shading_geometry(tangent, to_camera[None], to_light[None], np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1, int))
     return float(geom.theta_i[0, 0]), float(geom.theta_r[0, 0]), float(geom.phi[0, 0])
 
 
@@ -52,8 +52,8 @@ def test_shapes_per_fragment_and_light():
     w = rng.normal(size=(7, 3))
     w /= np.linalg.norm(w, axis=1, keepdims=True)
     lights = np.eye(3)
-    geom = shading_geometry(t, w, lights, np.ones((7, 3)), np.arange(7))
-    assert geom.theta_i.shape == geom.phi.shape == geom.hair_count.shape == (7, 3)
+    geom = shading_geometry(t, w, lights, np.ones((7, 3)), np.full((7, 3), 2.0), np.arange(7))
+    assert geom.theta_i.shape == geom.phi.shape == geom.hair_count.shape == geom.hairs_behind.shape == (7, 3)
     assert geom.theta_r.shape == geom.strand_random.shape == (7, 1)
     assert geom.theta_i.dtype == np.float32
     assert np.all((geom.strand_random >= 0) & (geom.strand_random < 1))

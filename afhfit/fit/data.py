@@ -7,7 +7,7 @@ Photographs (the scene's ``[photo]`` table, CONTRACT.md): a reference pixel is m
 
 coverage the render's own, and the render is mapped so (:func:`photographed`) before it is
 compared; pixels the camera clipped (an encoded value >= saturation in any channel) are left out
-of the mask. Without ``[photo]`` the gain is 1 and the background black: hair over black, as
+of the mask, which the report scores, and the fit compares them as lower bounds (residuals.py). Without ``[photo]`` the gain is 1 and the background black: hair over black, as
 path-traced references are.
 """
 
@@ -61,7 +61,8 @@ class Split:
 
     ``references`` (L, H, W, 3) linear premultiplied RGB; ``mask`` (L, H, W): pixels that are hair
     in the reference and in the render (residuals.py) and not clipped; ``clipped`` (L, H, W) the
-    camera's clipped pixels; ``gain`` and ``background`` as in :func:`photographed`.
+    camera's clipped pixels, ``clipped_hair`` those that are hair (the fit's lower bounds);
+    ``gain`` and ``background`` as in :func:`photographed`.
     """
 
     light_names: tuple[str, ...]
@@ -72,7 +73,7 @@ class Split:
     gain: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))
     background: np.ndarray | None = None  # None: black
     mask_sources: tuple[str, ...] | None = None  # None: given as arrays
-    clipped_hair: tuple[int, ...] | None = None  # per light, hair pixels left out of the mask as clipped
+    clipped_hair: np.ndarray | None = None  # (L, H, W), hair pixels left out of the mask as clipped
 
     def photographed(self, images: np.ndarray) -> np.ndarray:
         """The split's renders (L, H, W, 3) as its references record them (module docstring)."""
@@ -84,7 +85,7 @@ class Split:
         backdrop's colour (report.json)."""
         lights = range(len(self.light_names))
         return [{"mask": self.mask_sources[k] if self.mask_sources else "given",
-                 "clipped_pixels": self.clipped_hair[k] if self.clipped_hair else 0,
+                 "clipped_pixels": 0 if self.clipped_hair is None else int(self.clipped_hair[k].sum()),
                  "background": [0.0, 0.0, 0.0] if self.background is None else [float(v) for v in self.background[k]]}
                 for k in lights]
 
@@ -200,7 +201,7 @@ def split_from_arrays(names, prepared, references: np.ndarray, coverage: np.ndar
     ``photo``: Split's gain, background and mask_sources."""
     mask = hair_mask(coverage, np.asarray(prepared.alpha))
     if clipped is not None:
-        photo["clipped_hair"] = tuple(int(n) for n in (mask & clipped).sum(axis=(1, 2)))
+        photo["clipped_hair"] = mask & clipped
         mask &= ~clipped
     if not mask.any():
         raise InputError(

@@ -32,7 +32,7 @@ def save_figure(figure: Figure, path: str | Path) -> None:
         figure.savefig(temporary, dpi=110)
 
 
-CLIPPED_COLOUR = (1.0, 0.0, 1.0, 1.0)  # magenta: pixels the camera clipped, not compared
+CLIPPED_COLOUR = (1.0, 0.0, 1.0, 1.0)  # magenta: pixels the camera clipped (fitted as lower bounds, not scored)
 
 
 def comparison_figure(rows: list[dict]) -> Figure:
@@ -61,7 +61,7 @@ def comparison_figure(rows: list[dict]) -> Figure:
             axis.set_axis_off()
         figure.colorbar(shown, ax=axes[k, 2], fraction=0.046, shrink=0.8)
     if any(row.get("clipped") is not None and np.any(row["clipped"]) for row in rows):
-        figure.suptitle("magenta: clipped in the photo, not compared", fontsize=8)
+        figure.suptitle("magenta: clipped in the photo (fitted as lower bounds, not scored)", fontsize=8)
     return figure
 
 

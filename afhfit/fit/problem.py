@@ -132,7 +132,7 @@ def split_residual_data(split: Split, settings: FitSettings, column: BlockColumn
     camera's map of the render (data.photographed)."""
     offset = split.photographed(np.zeros(split.references.shape, np.float32))
     return residual_data(canonical(split.prepared), split.references, split.mask, settings.levels, settings.epsilon,
-                         column, gain=split.gain, offset=offset, clipped=split.clipped)
+                         column, gain=split.gain, offset=offset, clipped=split.clipped_hair)
 
 
 def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Problem:
@@ -145,7 +145,8 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
     scale = brightness_ratio(rendered, train.references - offset, train.mask)  # of the hair's part
     start = scaled_brightness(start, scale)
     block = 2 ** (settings.levels - 1)
-    column = BlockColumn.of(sample_blocks(train.mask, block, settings.pixels, settings.seed), block) if settings.pixels else None
+    compared = train.mask if train.clipped_hair is None else train.mask | train.clipped_hair
+    column = BlockColumn.of(sample_blocks(compared, block, settings.pixels, settings.seed), block) if settings.pixels else None
     residuals_data = split_residual_data(train, settings, column)
     stages = tuple(stage_weights(settings.levels))
     all_levels = (residuals_data, jnp.asarray(stages[-1]))
@@ -181,4 +182,5 @@ def on_blocks(split: Split, column: BlockColumn) -> Split:
     """``split`` restricted to the fit's pixel blocks (residuals.sample_blocks), as a column of them."""
     return dataclasses.replace(split, prepared=column.scene(canonical(split.prepared)),
                                references=column.images(split.references), mask=column.planes(split.mask),
-                               clipped=None if split.clipped is None else column.planes(split.clipped))
+                               clipped=None if split.clipped is None else column.planes(split.clipped),
+                               clipped_hair=None if split.clipped_hair is None else column.planes(split.clipped_hair))

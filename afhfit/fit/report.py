@@ -212,7 +212,7 @@ def mask_notes(lights: list[dict]) -> list[str]:
     if guessed:
         notes.append(f"mask guessed (no matte, no alpha: luminance threshold) for: {', '.join(guessed)}")
     if clipped:
-        notes.append(f"clipped hair pixels, not compared: {', '.join(clipped)}")
+        notes.append(f"clipped hair pixels (fitted as lower bounds, not scored): {', '.join(clipped)}")
     return notes
 
 

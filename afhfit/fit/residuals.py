@@ -20,8 +20,13 @@ mostly noise.
 Mask. Only pixels that are hair in both images count: the reference's matte or alpha >= 0.5
 (or, for a reference with neither, luminance above ``[fit] mask_threshold`` times its 99th
 percentile, in any train light) and the rendered coverage >= 0.5. A pixel where only one image
-has hair says something about the groom, not about the shading. A photograph's clipped pixels
-are left out, and so is every coarse block holding one.
+has hair says something about the groom, not about the shading.
+
+Clipped highlights. A photograph's clipped pixel says only "at least this bright": the camera
+recorded at most what was there. Its entries, and those of every coarse block holding one, are
+lower bounds, compared one-sidedly: r = min(r, 0), zero wherever the render is at least as bright
+(and no slope there). Leaving them out instead would bias the fit toward dim highlights, as the
+brightest pixels of every highlight would be the ones missing.
 
 Photographs. The render is compared as the camera records it, gain * render + (1 - coverage) *
 background (data.photographed): an affine map with fixed coefficients (the coverage does not
@@ -77,12 +82,17 @@ def box_downsample(images, factor: int):
 
 def coarse_mask(mask: np.ndarray, factor: int, clipped: np.ndarray | None = None) -> np.ndarray:
     """(..., H, W) -> (..., H/factor, W/factor) bool: blocks at least half masked and, where
-    ``clipped`` is given, holding no clipped pixel (a block mean over a clipped highlight says
-    only "at least this bright")."""
+    ``clipped`` is given, holding no clipped pixel (a block mean over a clipped highlight is only a
+    lower bound: the report does not score it)."""
     blocks = box_downsample(np.asarray(mask, np.float32)[..., None], factor)[..., 0] >= 0.5
     if clipped is None:
         return blocks
-    return blocks & ~(box_downsample(np.asarray(clipped, np.float32)[..., None], factor)[..., 0] > 0)
+    return blocks & ~touched_blocks(clipped, factor)
+
+
+def touched_blocks(pixels: np.ndarray, factor: int) -> np.ndarray:
+    """(..., H, W) -> (..., H/factor, W/factor) bool: blocks holding at least one of ``pixels``."""
+    return box_downsample(np.asarray(pixels, np.float32)[..., None], factor)[..., 0] > 0
 
 
 def reference_coverage(references: np.ndarray, alphas: list, threshold: float) -> np.ndarray:
@@ -128,14 +138,16 @@ def encode_slope(x, space: Space):
 
 class Level(eqx.Module):
     """One pyramid level: which entries of the downsampled (L, h, w, 3) render are compared, the
-    encoded reference there, and the photograph's affine map of the render there (data.photographed:
-    compared = gain * render + offset; 1 and 0 for references over black)."""
+    encoded reference there, the photograph's affine map of the render there (data.photographed:
+    compared = gain * render + offset; 1 and 0 for references over black) and which entries hold
+    a clipped pixel (module docstring)."""
 
     factor: int = eqx.field(static=True)
     index: jnp.ndarray  # int32 (N,), flat indices into the downsampled render
     target: jnp.ndarray  # (N,), the downsampled reference there, encoded
     gain: jnp.ndarray  # (N,), the camera's gain of each entry's channel
     offset: jnp.ndarray  # (N,), the downsampled (1 - coverage) * background there
+    lower_bound: jnp.ndarray  # bool (N,), the target is a lower bound (clipped highlights)
 
 
 class Residuals(eqx.Module):
@@ -221,18 +233,22 @@ class BlockColumn:
 def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: Space,
                   gain: np.ndarray | None = None, offset: np.ndarray | None = None,
                   clipped: np.ndarray | None = None) -> Level:
-    """Level ``factor``: coarse pixels whose blocks are mostly (>= half) masked and hold no clipped
-    pixel (coarse_mask); ``gain`` (3,) and ``offset`` (L, H, W, 3) map the render as the camera
+    """Level ``factor``: coarse pixels whose blocks are mostly (>= half) hair, ``mask`` or
+    ``clipped`` (L, H, W: hair pixels the camera clipped); entries of blocks holding a clipped
+    pixel are lower bounds. ``gain`` (3,) and ``offset`` (L, H, W, 3) map the render as the camera
     records it (default 1 and 0)."""
     gain = np.ones(3, np.float32) if gain is None else gain
     offset = np.zeros(references.shape, np.float32) if offset is None else offset
+    clipped = np.zeros(mask.shape, bool) if clipped is None else clipped
     coarse = box_downsample(references, factor)
-    channels_mask = np.broadcast_to(coarse_mask(mask, factor, clipped)[..., None], coarse.shape)
-    index = np.flatnonzero(channels_mask).astype(np.int32)
+    channels = coarse.shape
+    index = np.flatnonzero(np.broadcast_to(coarse_mask(mask | clipped, factor)[..., None], channels)).astype(np.int32)
+    lower_bound = np.broadcast_to(touched_blocks(clipped, factor)[..., None], channels).reshape(-1)[index]
     target = encode(jnp.asarray(coarse.reshape(-1)[index]), space)
     entry_gain = np.asarray(gain, np.float32)[index % 3]
     entry_offset = box_downsample(np.asarray(offset, np.float32), factor).reshape(-1)[index]
-    return Level(factor, jnp.asarray(index), target, jnp.asarray(entry_gain), jnp.asarray(entry_offset))
+    return Level(factor, jnp.asarray(index), target, jnp.asarray(entry_gain), jnp.asarray(entry_offset),
+                 jnp.asarray(lower_bound))
 
 
 def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: int, epsilon: float,
@@ -242,8 +258,8 @@ def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: in
     coarsest first. ``references`` (L, H, W, 3) and ``mask`` (L, H, W) are the train lights';
     ``column`` (sample_blocks' blocks) restricts the compared pixels, and the rendered
     fragments, to a set of blocks, rendered as a column of them. A photograph's ``gain`` (3,),
-    ``offset`` (L, H, W, 3) and ``clipped`` pixels (L, H, W): data.photographed (default: hair
-    over black, nothing clipped)."""
+    ``offset`` (L, H, W, 3) and clipped hair pixels ``clipped`` (L, H, W): data.photographed
+    (default: hair over black, nothing clipped)."""
     space = residual_space(references, mask, epsilon)
     if column is not None:
         prepared = column.scene(prepared)
@@ -268,28 +284,36 @@ def level_scale(data: Residuals, k: int) -> float:
     return float(np.sqrt(data.levels[-1].index.shape[0] / max(data.levels[k].index.shape[0], 1)))
 
 
+def level_differences(images, data: Residuals, k: int):
+    """Level k's compared values, gain * render + offset, and encode(them) - encode(reference),
+    one-sided where the reference is a lower bound (module docstring)."""
+    level = data.levels[k]
+    values = level.gain * level_values(images, level)[:, 0] + level.offset
+    difference = encode(values, data.space) - level.target
+    return values, jnp.where(level.lower_bound, jnp.minimum(difference, 0.0), difference)
+
+
 def pyramid_residuals(images, data: Residuals, weights):
-    """All levels' residuals in one vector: level k's encode(gain render + offset) -
-    encode(reference), times level_scale and weights[k] (0 leaves it out)."""
-    parts = []
-    for k, level in enumerate(data.levels):
-        values = level.gain * level_values(images, level)[:, 0] + level.offset
-        parts.append((weights[k] * level_scale(data, k)) * (encode(values, data.space) - level.target))
-    return jnp.concatenate(parts)
+    """All levels' residuals in one vector: level k's level_differences times level_scale and
+    weights[k] (0 leaves it out)."""
+    return jnp.concatenate([(weights[k] * level_scale(data, k)) * level_differences(images, data, k)[1]
+                            for k in range(len(data.levels))])
 
 
 def pyramid_jacobian(images, image_jacobian, data: Residuals, weights):
     """d(pyramid_residuals)/dy from the image Jacobian (L, H*W, 3, n): box-downsampling, the
-    gather and the camera's map are linear, then the chain rule through encode."""
+    gather and the camera's map are linear, then the chain rule through encode (zero where a
+    lower bound is met)."""
     lights, height, width = images.shape[:3]
     n = image_jacobian.shape[-1]
     as_image = image_jacobian.reshape(lights, height, width, 3 * n)
     parts = []
     for k, level in enumerate(data.levels):
-        values = level.gain * level_values(images, level)[:, 0] + level.offset
+        values, difference = level_differences(images, data, k)
+        met = level.lower_bound & (difference >= 0.0)
         rows = level_values(as_image, level)  # (N, n)
         scale = (weights[k] * level_scale(data, k)) * level.gain * encode_slope(values, data.space)
-        parts.append(rows * scale[:, None])
+        parts.append(rows * jnp.where(met, 0.0, scale)[:, None])
     return jnp.concatenate(parts)
 
 

@@ -1,0 +1,115 @@
+"""Rungs 1-3 of the validation ladder (benchmarks/bench_transport.py), small: afhfit's research
+shader at Mitsuba's own ``hair`` parameters renders what Mitsuba 3 (scalar_rgb) path-traces.
+
+A 48 x 48 film of the procedural wig (the default scene's camera and fibres a fifth of a pixel
+wide, as on the 256 x 256 sets), lit from the front, the side and behind:
+
+- rung 1, a sparse wig (300 strands, hardly a fibre shadows another): the direct light (Mitsuba's
+  max_depth 2) is the fibre function on the film, and the multiple scattering's share of the
+  light is the path tracer's (for blond hair it is a third to a half even here);
+- rungs 2 and 3, a dense wig (8000 strands): the direct light with its shadows, and the whole image.
+
+Each bound says what was measured (2026-12-16) and how much room it leaves; the mean over the hair
+of a Mitsuba image here is good to about 1%.
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mitsuba")
+
+import afhfit  # noqa: E402
+from afhfit.groom import load_groom  # noqa: E402
+from afhfit.io.presets import Preset  # noqa: E402
+from afhfit.reference import BLOND_HAIR, render_reference  # noqa: E402
+from afhfit.reference.fibre import research_controls  # noqa: E402
+from afhfit.scene import scene_from_dict  # noqa: E402
+from afhfit.shading.research import params_from_values  # noqa: E402
+
+SIZE = 48
+LIGHTS = {  # the default scene's front, right and back lights (direction of travel)
+    "front": [0.0, -0.3, -1.0],
+    "right": [-1.0, -0.2, 0.0],
+    "back": [0.0, -0.35, 1.0],
+}
+COVERED = 0.5
+
+
+def wig_scene(strands: int):
+    return scene_from_dict({
+        "camera": {"origin": [0.0, 0.4, 9.0], "target": [0.0, -0.55, 0.0], "up": [0, 1, 0], "fov": 30.0,
+                   "width": SIZE, "height": SIZE},
+        "groom": {"path": "procedural:wig", "strands": strands, "diameter": 0.02},
+        "light": [{"name": name, "direction": direction, "irradiance": [10.0, 10.0, 10.0]}
+                  for name, direction in LIGHTS.items()],
+        "render": {"cache": False},
+    })
+
+
+def ladder(strands: int, spp: int) -> dict:
+    """Per light: afhfit's direct and whole mean over the hair, divided by Mitsuba's, and
+    Mitsuba's multiple-scattering share of the whole."""
+    scene = wig_scene(strands)
+    groom = load_groom(scene.groom)
+    passes = afhfit.render_passes(scene, Preset("research", params_from_values(research_controls(BLOND_HAIR), "Mitsuba")))
+    out = {}
+    for light in scene.lights:
+        direct, full = (render_reference(scene, groom, light, bsdf=BLOND_HAIR, spp=spp, max_depth=depth,
+                                         variant="scalar_rgb", seed=1) for depth in (2, 32))
+        ours = passes[light.name]
+        hair = (full[..., 3] >= COVERED) & (ours["A"] >= COVERED)
+        theirs_direct, theirs_full = direct[hair, :3].sum(), full[hair, :3].sum()
+        out[light.name] = {
+            "direct": ours["direct"][hair].sum() / theirs_direct,
+            "whole": (ours["direct"] + ours["multiple"])[hair].sum() / theirs_full,
+            "mitsuba_multiple_share": 1.0 - theirs_direct / theirs_full,
+            "afhfit_multiple_share": ours["multiple"][hair].sum() / (ours["direct"] + ours["multiple"])[hair].sum(),
+        }
+    return out
+
+
+@pytest.fixture(scope="module")
+def sparse():
+    return ladder(300, spp=256)
+
+
+@pytest.fixture(scope="module")
+def dense():
+    return ladder(8000, spp=128)
+
+
+@pytest.mark.parametrize("light", LIGHTS)
+def test_rung1_isolated_fibres_direct_light(sparse, light):
+    """Measured 0.98 (front), 1.01 (right), 1.09 (back)."""
+    assert 0.93 < sparse[light]["direct"] < 1.12, sparse[light]
+
+
+@pytest.mark.parametrize("light", LIGHTS)
+def test_rung1_multiple_scattering_as_much_as_the_path_tracer_s(sparse, light):
+    """The multiple scattering's share of the light is the path tracer's within 0.15 (measured
+    0.42 / 0.64 / 0.41 against Mitsuba's 0.31 / 0.61 / 0.53): a Dual Scattering that assumes a
+    dense volume behind every point gave several times the direct light here."""
+    row = sparse[light]
+    assert abs(row["afhfit_multiple_share"] - row["mitsuba_multiple_share"]) < 0.15, row
+    assert 0.8 < row["whole"] < 1.2, row
+
+
+def test_rung2_direct_light_from_the_camera_s_side(dense):
+    """Measured 0.99."""
+    assert 0.95 < dense["front"]["direct"] < 1.05, dense["front"]
+
+
+@pytest.mark.parametrize("light", ["right", "back"])
+def test_rung2_direct_light_from_beside_and_behind(dense, light):
+    """Measured 1.26 (right) and 1.01 (back). Open: a fragment has one visibility for its whole
+    width, where being lit from beside or behind depends on the offset across the fibre (README,
+    "What it reaches"); the upper bound is the bundled sets' worst, 1.39."""
+    assert 0.9 < dense[light]["direct"] < 1.4, dense[light]
+
+
+@pytest.mark.parametrize("light", LIGHTS)
+def test_rung3_the_whole_image(dense, light):
+    """Measured 0.97 / 0.88 / 0.86, with Mitsuba's multiple scattering 45-63% of the light."""
+    row = dense[light]
+    assert row["mitsuba_multiple_share"] > 0.3, "the dense wig must scatter a fair share of its light"
+    assert 0.8 < row["whole"] < 1.15, row
