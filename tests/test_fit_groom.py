@@ -16,6 +16,8 @@ from afhfit.shading import afc
 
 from test_fit_recovery import TRUTH
 
+pytestmark = pytest.mark.slow
+
 SIZE = 64
 LIGHTS = [
     ("front", [0.0, -0.3, -1.0], "train"),

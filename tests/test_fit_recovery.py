@@ -17,6 +17,8 @@ from afhfit.shading import afc, shader_for
 
 from helpers import synthetic_prepared
 
+pytestmark = pytest.mark.slow
+
 TRUTH = {
     "r_color": [0.9, 0.85, 0.8],
     "r_intensity": 0.4,

@@ -18,6 +18,8 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
+pytestmark = pytest.mark.slow
+
 import afhfit  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
 from afhfit.io.presets import Preset  # noqa: E402
