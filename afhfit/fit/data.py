@@ -7,8 +7,9 @@ Photographs (the scene's ``[photo]`` table, CONTRACT.md): a reference pixel is m
 
 coverage the render's own, and the render is mapped so (:func:`photographed`) before it is
 compared; pixels the camera clipped (an encoded value >= saturation in any channel) are left out
-of the mask, which the report scores, and the fit compares them as lower bounds (residuals.py). Without ``[photo]`` the gain is 1 and the background black: hair over black, as
-path-traced references are.
+of the mask that the report scores, and the fit compares them as lower bounds (residuals.py).
+Without ``[photo]`` the gain is 1 and the background black: hair over black, as path-traced
+references are.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ class Split:
     gain: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))
     background: np.ndarray | None = None  # None: black
     mask_sources: tuple[str, ...] | None = None  # None: given as arrays
-    clipped_hair: np.ndarray | None = None  # (L, H, W), hair pixels left out of the mask as clipped
+    clipped_hair: np.ndarray | None = None  # (L, H, W): clipped hair, out of the mask, the fit's lower bounds
 
     def photographed(self, images: np.ndarray) -> np.ndarray:
         """The split's renders (L, H, W, 3) as its references record them (module docstring)."""
