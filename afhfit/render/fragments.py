@@ -496,8 +496,7 @@ def composite(cell: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarr
     # the areas are exact and the masks sampled, so a cell's weights may add up to a little more
     # than the cell: scaled back to it, coverage never exceeds 1
     starts = _run_starts(cell)
-    total = np.add.reduceat(weight, starts) if len(starts) else weight[:0]
-    return weight / np.repeat(np.maximum(total, 1.0), np.diff(np.append(starts, len(cell))))
+    return weight / _per_entry(np.maximum(_sum_runs(weight, starts), 1.0), starts, len(cell))
 
 
 def masks_in_front(cell: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -534,7 +533,7 @@ def composite_entries(entries: CellEntries, film: Film) -> CellWeights:
     order = depth_order(entries, film.n_cells) if len(entries.cell) else np.zeros(0, np.int64)
     cell, strand = entries.cell[order], entries.strand[order]
     starts = _run_starts(cell, strand)
-    area = np.add.reduceat(entries.area[order], starts) if len(starts) else entries.area[:0]
+    area = _sum_runs(entries.area[order], starts)
     mask = np.bitwise_or.reduceat(entries.mask[order], starts) if len(starts) else entries.mask[:0]
     weight = composite(cell[starts], np.minimum(area, 1.0), mask) / (film.aa * film.aa)
     return CellWeights(cell[starts] // (film.aa * film.aa), strand[starts], weight, order[starts])
@@ -554,8 +553,8 @@ def merge_per_strand(cells: CellWeights, entries: CellEntries, n_strands: int, w
     axis = table[:, 3:6]
     tangent = axis / np.maximum(np.sqrt(np.einsum("fk,fk->f", axis, axis)), 1e-30)[:, None]
     starts = _run_starts(pixel, strand)
-    total = np.add.reduceat(weight, starts) if len(starts) else weight[:0]
-    share = (weight / np.repeat(total, np.diff(np.append(starts, len(weight)))))[:, None].astype(np.float32)
+    total = _sum_runs(weight, starts)
+    share = (weight / _per_entry(total, starts, len(weight)))[:, None].astype(np.float32)
     mean_tangent = _sum_runs(share * tangent, starts)
     norm = np.sqrt(np.einsum("fk,fk->f", mean_tangent, mean_tangent))[:, None]
     # a strand folding back inside one pixel: keep a real tangent rather than a near-zero mean
@@ -572,6 +571,11 @@ def merge_per_strand(cells: CellWeights, entries: CellEntries, n_strands: int, w
 
 def _sum_runs(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return np.add.reduceat(values, starts, axis=0) if len(starts) else values[:0]
+
+
+def _per_entry(per_run: np.ndarray, starts: np.ndarray, count: int) -> np.ndarray:
+    """Each run's value repeated over the run's entries (runs from :func:`_run_starts`)."""
+    return np.repeat(per_run, np.diff(np.append(starts, count)), axis=0)
 
 
 def concatenate_entries(chunks: list[CellEntries]) -> CellEntries:
