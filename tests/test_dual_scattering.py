@@ -152,3 +152,31 @@ def test_backscattering_attenuation_grows_with_the_volume_behind_from_none_to_th
     t = a_f + a_b - r
     R = float(ds.semi_infinite_reflectance(r, t, absorbed))
     assert values[-1] == pytest.approx(t * (a_b + a_f * R * t / (1 - r * R)) / (1 - r * R), rel=1e-5)
+
+
+def test_attenuation_behind_from_the_table_is_the_backscattering_attenuation():
+    """A_b from the per-inclination BackscatteringVolume (two expm1 per point) equals the formula
+    it was rearranged from, for every count of fibres behind, lossless and opaque fibres too."""
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        absorbed = np.array([1e-7, 1e-3, 0.05, 0.3, 0.7, 0.999])
+        a_b = rng.uniform(0, 1, 6) * (1 - absorbed)
+        a_f = 1 - absorbed - a_b
+        reversal = rng.uniform(0, 1, 6) * (a_f + a_b)
+        volume = ds.backscattering_volume(a_f, a_b, reversal, absorbed)
+        at = ds.DualScatteringTable(a_f, a_b, a_f, a_f, a_f, volume)  # only a_b and the volume are read
+        for m in (0.0, 0.01, 0.5, 1.0, 1.001, 2.5, 40.0, 1e5):
+            ours = np.asarray(ds.attenuation_behind(at, jnp.float64(m)))
+            np.testing.assert_allclose(ours, np.asarray(ds.backscattering_attenuation(a_f, a_b, reversal, absorbed, m)),
+                                       rtol=1e-9, atol=1e-15)
+    for m in (0.0, 0.5, 3.0, 1e4):  # float32, lossless: finite values and slopes
+        slope = jax.grad(lambda r, m: ds.attenuation_behind(ds.lookup(table_for(r), 0.3), m)[0], argnums=(0, 1))(
+            jnp.float32(0.1), jnp.float32(m))
+        assert all(np.isfinite(np.asarray(g)) for g in slope)
+
+
+def table_for(reversal):
+    """A table of a lossless fibre that turns ``reversal`` of diffuse light around (all channels)."""
+    ones = jnp.ones((ds.TABLE_SIZE, 3))
+    a_f, a_b, absorbed = 0.8 * ones, 0.2 * ones, 0.0 * ones
+    return ds.DualScatteringTable(a_f, a_b, ones, ones, ones, ds.backscattering_volume(a_f, a_b, reversal * ones, absorbed))

@@ -1,5 +1,5 @@
 """The bundled user-study references (Mitsuba path traces, 8 lights: 4 train, 4 heldout), fitted
-end to end through the command line at 64 x 64 (the 256 x 256 references box-downsampled 4 x 4,
+end to end through the command line, and by notebooks/fit_userstudy.ipynb, at 64 x 64 (the 256 x 256 references box-downsampled 4 x 4,
 which is what a 64 x 64 camera with 4 x 4 supersampling sees), then scored again by `afhfit eval`.
 
 The bound: the heldout lights' mean relative RMSE after 4 x 4 box-downsampling (report.py) below
@@ -8,6 +8,9 @@ bound with the reduced budget here (FIT_TABLE, about two minutes on two cores); 
 preset scores 1.40. For scale, the references' own Monte Carlo noise is about 0.22 per pixel at
 256 x 256 (reference_images/userstudy/settings.json) and the AFC shader, the renderer's shadowing
 and the path tracer's hair BSDF differ, so no controls reach 0.
+
+Both tests are in this file so that they run one after the other on one worker: the second finds
+the scene's precomputation and the fit's compiled step in the run's caches (tests/conftest.py).
 """
 
 import json
@@ -16,8 +19,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import nbformat
 import numpy as np
 import pytest
+from nbclient import NotebookClient
 
 from afhfit.fit.residuals import box_downsample
 from afhfit.io.images import read_image, write_image
@@ -74,3 +79,18 @@ def test_userstudy_fit_and_eval_through_the_command_line(tmp_path):
     again = json.loads((tmp_path / "eval" / "report.json").read_text())
     np.testing.assert_allclose(again["summary"]["heldout"]["relative_rmse_coarse"], heldout, rtol=1e-3)
     assert "heldout mean" in evaluated.stdout
+
+
+def test_userstudy_notebook_runs(monkeypatch):
+    """The notebook runs from top to bottom with a small iteration budget."""
+    monkeypatch.setenv("AFHFIT_ROOT", str(ROOT))
+    monkeypatch.setenv("AFHFIT_NOTEBOOK_SIZE", "64")
+    monkeypatch.setenv("AFHFIT_NOTEBOOK_FIT", "max_steps = 4\nlevels = 2\npixels = 256")
+    notebook = nbformat.read(ROOT / "notebooks" / "fit_userstudy.ipynb", as_version=4)
+    NotebookClient(notebook, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
+    outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.get("outputs", [])]
+    assert not [output for output in outputs if output.get("output_type") == "error"]
+    images = [output for output in outputs if "image/png" in output.get("data", {})]
+    assert len(images) >= 3  # references, comparison, convergence
+    text = "".join(output.get("text", "") for output in outputs)
+    assert "heldout mean" in text and "preset.json" in text

@@ -174,7 +174,9 @@ def test_shading_in_chunks_renders_and_differentiates_as_in_one_go(monkeypatch):
     def results():
         loss = lambda p: jnp.sum(probe * render_linear(shader, p, prepared))
         tangent = jax.tree.map(jnp.ones_like, params)
-        return (render_linear(shader, params, prepared), jax.grad(loss)(params), jax.jvp(loss, (params,), (tangent,))[1])
+        # traced anew for each CHUNK_PAIRS; compiled, as the fit runs it (op by op it took minutes)
+        both = eqx.filter_jit(lambda p, t: (render_linear(shader, p, prepared), jax.grad(loss)(p), jax.jvp(loss, (p,), (t,))[1]))
+        return both(params, tangent)
 
     one_go = results()
     monkeypatch.setattr(shade, "CHUNK_PAIRS", 64)

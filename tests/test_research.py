@@ -365,7 +365,7 @@ def test_multiple_scattering_vanishes_for_a_lit_point_only_locally():
     g = geometry(0.3, -0.1, 2.0, 0.0)
     energies, table = table_of(shader, p)
     at = ds.lookup(table, g.theta_i)
-    A_b = ds.backscattering_attenuation_at(at, g.hairs_behind)
+    A_b = ds.attenuation_behind(at, g.hairs_behind)
     f_back = ds.backscattering(jnp.asarray(0.3), jnp.asarray(-0.1), g.cos_half_phi, A_b, at.delta_b, at.sigma_b2)
     np.testing.assert_allclose(multiple(shader, p, g), ds.DENSITY_BACK * f_back * math.cos(0.3), rtol=1e-5)
 

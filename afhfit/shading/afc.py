@@ -526,7 +526,7 @@ class AFCShader(ds.DualScatteringShader):
         back_adjust = channels(params.back_color * params.back_intensity, theta_h)
         back_centre = at.delta_b + params.back_shift
         back_variance = at.sigma_b2 + params.back_width**2 + path.variance
-        A_b = ds.backscattering_attenuation_at(at, geom.hairs_behind)  # the volume behind each point
+        A_b = ds.attenuation_behind(at, geom.hairs_behind)  # the volume behind each point
         f_back = back_adjust * ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, back_centre, back_variance)
         lobes = params.multiple_scattering_lobes
         f_scatter = forward_scattering(lobes, self.multiple, theta_h, jnp.abs(geom.phi), geom.cos_half_phi, inverse_cos2_theta_d, path.variance)

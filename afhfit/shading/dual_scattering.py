@@ -85,16 +85,36 @@ class LobeEnergies(eqx.Module):
     window: Float[Array, "T W X 3"] | None = None  # energy into |phi' - phi| < pi/2, phi = WINDOW_CENTRES
 
 
+class BackscatteringVolume(eqx.Module):
+    """What :func:`backscattering_attenuation` computes before it knows m, the fibres behind the
+    point, per light inclination and channel (T, 3): with it, A_b at a point costs two expm1 and
+    a few products (:func:`attenuation_behind`), not the square root and logarithms of R.
+
+    With R = semi_infinite_reflectance(r, t), kappa = t^2 / (1 - r R)^2 and u_m = 1 - kappa^m,
+    stack_reflectance is R_m = R u_m / ((1 - R^2) + R^2 u_m) and 1 - r R_m = ((1 - R^2) + R (R - r) u_m)
+    / ((1 - R^2) + R^2 u_m), so
+
+        A_b = min(m, 1) t (a_b + a_f t R u_{m-1} / ((1 - R^2) + R (R - r) u_{m-1}))
+              ((1 - R^2) + R^2 u_m) / ((1 - R^2) + R (R - r) u_m).
+    """
+
+    log_kappa: Float[Array, "T 3"]  # log kappa, the per-layer factor of (R_m - R) / (R_m - 1 / R)
+    not_reflected: Float[Array, "T 3"]  # 1 - R^2
+    reflected2: Float[Array, "T 3"]  # R^2
+    turned: Float[Array, "T 3"]  # R (R - r) >= 0 (R >= r: the stack turns around at least the first fibre's share)
+    passed: Float[Array, "T 3"]  # t = a_f + a_b - r
+    passed_back: Float[Array, "T 3"]  # a_f t R
+
+
 class DualScatteringTable(eqx.Module):
     """The model's averaged quantities on the theta_i grid TABLE_THETA_I, per channel (T, 3)."""
 
     a_f: Float[Array, "T 3"]  # average forward attenuation
     a_b: Float[Array, "T 3"]  # average backward attenuation
     beta_f2: Float[Array, "T 3"]  # average forward variance
-    reversal: Float[Array, "T 3"]  # what a fibre turns around of diffuse light (LobeEnergies.reversal)
-    absorbed: Float[Array, "T 3"]  # 1 - a_f - a_b, without cancellation
     delta_b: Float[Array, "T 3"]  # average backscattering shift
     sigma_b2: Float[Array, "T 3"]  # average backscattering variance
+    volume: BackscatteringVolume  # A_b's parts independent of the fibres behind (backscattering_volume)
 
 
 def _weighted_mean(weights, values, axis):
@@ -126,7 +146,8 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
     spread_1 = jnp.sqrt(2.0 * beta_f2 + beta_b2)
     spread_3 = jnp.sqrt(2.0 * beta_f2 + 3.0 * beta_b2)
     sigma_b = (1.0 + DENSITY_BACK * a_f2) * (spread_1 + a_b2 * spread_3) / (1.0 + a_b2)  # a_b cancelled
-    return DualScatteringTable(a_f, a_b, beta_f2, jnp.sum(energies.reversal, axis=1), energies.absorbed, delta_b, sigma_b**2)
+    volume = backscattering_volume(a_f, a_b, jnp.sum(energies.reversal, axis=1), energies.absorbed)
+    return DualScatteringTable(a_f, a_b, beta_f2, delta_b, sigma_b**2, volume)
 
 
 def semi_infinite_reflectance(r, t, absorbed):
@@ -162,7 +183,7 @@ def stack_reflectance(r, t, absorbed, layers):
     with 1 - kappa^m = -expm1(m log kappa) (exact for thin stacks, and lossless ones with
     ABSORPTION_FLOOR: R_m = m r / (1 + (m - 1) r) there), R_0 = 0 and R_m -> R as m grows."""
     R = semi_infinite_reflectance(r, t, absorbed)
-    log_kappa = 2.0 * (jnp.log(jnp.maximum(t, 1e-30)) - jnp.log1p(-r * R))  # t = 0: kappa^m = 0 for m > 0
+    log_kappa = _log_kappa(r, t, R)
     not_reflected = (1.0 - R) * (1.0 + R)
 
     def of(m):
@@ -191,7 +212,10 @@ def backscattering_attenuation(a_f, a_b, reversal, absorbed, hairs_behind):
     beside the camera at 1.9-2.9x Mitsuba's. And Zinke et al. send the light through the point's
     fibre first (A_1 + A_3 is, with r = a_b, the one- and three-reversal part of a_f (R_inf - a_b)):
     on the dense brown wig the multiple scattering under the light beside the camera was then
-    0.60x Mitsuba's, 1.05x between the fibres (blond 1.16x and 1.22x)."""
+    0.60x Mitsuba's, 1.05x between the fibres (blond 1.16x and 1.22x).
+
+    This is the definition; the shaders evaluate it per point rearranged (:func:`attenuation_behind`,
+    its m-independent part tabulated once per evaluation in :class:`BackscatteringVolume`)."""
     r = reversal
     t = jnp.maximum(a_f + a_b - r, 0.0)  # what keeps going: int E(phi) |phi| / pi dphi >= 0
     beneath_first, beneath_point = stack_reflectance(r, t, absorbed, (jnp.maximum(hairs_behind - 1.0, 0.0), hairs_behind))
@@ -199,9 +223,28 @@ def backscattering_attenuation(a_f, a_b, reversal, absorbed, hairs_behind):
     return jnp.minimum(hairs_behind, 1.0) * t * returned_between_fibres / (1.0 - r * beneath_point)
 
 
-def backscattering_attenuation_at(at: DualScatteringTable, hairs_behind):
-    """A_b from a table looked up at the points (:func:`lookup`), for their ``hairs_behind``."""
-    return backscattering_attenuation(at.a_f, at.a_b, at.reversal, at.absorbed, hairs_behind)
+def _log_kappa(r, t, R):
+    """log kappa = 2 (log t - log(1 - r R)); t = 0 gives kappa^m = 0 for m > 0."""
+    return 2.0 * (jnp.log(jnp.maximum(t, 1e-30)) - jnp.log1p(-r * R))
+
+
+def backscattering_volume(a_f, a_b, reversal, absorbed) -> BackscatteringVolume:
+    """:class:`BackscatteringVolume` of fibres with these energies (as :func:`backscattering_attenuation`)."""
+    r = reversal
+    t = jnp.maximum(a_f + a_b - r, 0.0)
+    R = semi_infinite_reflectance(r, t, absorbed)
+    return BackscatteringVolume(_log_kappa(r, t, R), (1.0 - R) * (1.0 + R), R * R, R * jnp.maximum(R - r, 0.0), t, a_f * t * R)
+
+
+def attenuation_behind(at: DualScatteringTable, hairs_behind):
+    """A_b at points with ``hairs_behind`` fibres beyond them, from a table looked up there
+    (:func:`lookup`): :func:`backscattering_attenuation` in the form of BackscatteringVolume."""
+    v, m = at.volume, hairs_behind
+    beneath_first = -jnp.expm1(jnp.maximum(m - 1.0, 0.0) * v.log_kappa)  # u_{m-1}
+    beneath_point = -jnp.expm1(m * v.log_kappa)  # u_m
+    returned = at.a_b + v.passed_back * beneath_first / (v.not_reflected + v.turned * beneath_first)
+    through_point = (v.not_reflected + v.reflected2 * beneath_point) / (v.not_reflected + v.turned * beneath_point)
+    return jnp.minimum(m, 1.0) * v.passed * returned * through_point
 
 
 def lookup(tables, theta_i):
