@@ -1,6 +1,7 @@
 """The bundled user-study references (Mitsuba path traces, 8 lights: 4 train, 4 heldout), fitted
-end to end through the command line, and by notebooks/fit_userstudy.ipynb, at 64 x 64 (the 256 x 256 references box-downsampled 4 x 4,
-which is what a 64 x 64 camera with 4 x 4 supersampling sees), then scored again by `afhfit eval`.
+end to end through the command line, and by notebooks/fit_userstudy.ipynb, at 64 x 64 (the
+256 x 256 references box-downsampled 4 x 4, which is what a 64 x 64 camera with 4 x 4
+supersampling sees), then scored again by `afhfit eval`.
 
 The bound: the heldout lights' mean relative RMSE after 4 x 4 box-downsampling (report.py) below
 HELDOUT_BOUND = 0.6. Measured: 0.46 with the default [fit] settings at 64 x 64, and below the

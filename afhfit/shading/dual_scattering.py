@@ -217,10 +217,15 @@ def backscattering_attenuation(a_f, a_b, reversal, absorbed, hairs_behind):
     This is the definition; the shaders evaluate it per point rearranged (:func:`attenuation_behind`,
     its m-independent part tabulated once per evaluation in :class:`BackscatteringVolume`)."""
     r = reversal
-    t = jnp.maximum(a_f + a_b - r, 0.0)  # what keeps going: int E(phi) |phi| / pi dphi >= 0
+    t = _passed_on(a_f, a_b, r)
     beneath_first, beneath_point = stack_reflectance(r, t, absorbed, (jnp.maximum(hairs_behind - 1.0, 0.0), hairs_behind))
     returned_between_fibres = a_b + a_f * beneath_first * t / (1.0 - r * beneath_first)
     return jnp.minimum(hairs_behind, 1.0) * t * returned_between_fibres / (1.0 - r * beneath_point)
+
+
+def _passed_on(a_f, a_b, reversal):
+    """t = a_f + a_b - r, what a fibre passes on of diffuse light: int E(phi) |phi| / pi dphi >= 0."""
+    return jnp.maximum(a_f + a_b - reversal, 0.0)
 
 
 def _log_kappa(r, t, R):
@@ -231,7 +236,7 @@ def _log_kappa(r, t, R):
 def backscattering_volume(a_f, a_b, reversal, absorbed) -> BackscatteringVolume:
     """:class:`BackscatteringVolume` of fibres with these energies (as :func:`backscattering_attenuation`)."""
     r = reversal
-    t = jnp.maximum(a_f + a_b - r, 0.0)
+    t = _passed_on(a_f, a_b, r)
     R = semi_infinite_reflectance(r, t, absorbed)
     return BackscatteringVolume(_log_kappa(r, t, R), (1.0 - R) * (1.0 + R), R * R, R * jnp.maximum(R - r, 0.0), t, a_f * t * R)
 
