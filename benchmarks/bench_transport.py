@@ -20,7 +20,8 @@ multiple parts apart (its render passes), and each rung draws reference | afhfit
 
     python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3]
 
-Prints the tables, writes benchmarks/results/transport.json and transport_rung<k>.png.
+Prints the tables, writes benchmarks/results/transport.json (the rungs and sets run replace their
+rows, the others are kept) and transport_rung<k>.png.
 """
 
 from __future__ import annotations
@@ -205,7 +206,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rungs = {int(r) for r in args.rungs.split(",")}
     RESULTS.mkdir(exist_ok=True)
-    results, images = {}, {}
+    stored = RESULTS / "transport.json"
+    results = json.loads(stored.read_text()) if stored.exists() else {}  # the rungs not re-run keep their rows
+    images = {}
     if 0 in rungs:
         for name in args.sets.split(","):
             bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
@@ -229,7 +232,7 @@ def main(argv=None) -> int:
             print_set(name, results[name])
         for rung in sorted(rungs & {2, 3}):
             figure(images["bundled"], f"rung{rung}", RESULTS / f"transport_rung{rung}.png")
-    (RESULTS / "transport.json").write_text(json.dumps(results, indent=2))
+    stored.write_text(json.dumps(results, indent=2))
     return 0
 
 

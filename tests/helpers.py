@@ -1,8 +1,8 @@
 """Shared test helpers: a small hand-built prepared scene, independent of the rasteriser.
 
 :func:`synthetic_prepared` fills an ``afhfit.render.PreparedScene`` with random but plausible
-values: a disc of hair pixels with two fragments each, a spread of fibre inclinations, azimuths
-and hair counts (in front and behind) per light. The renderer's own ``render_linear`` shades it.
+values: a disc of hair pixels with two fragments each, a spread of fibre inclinations, azimuths,
+hair counts (in front and behind) and lit parts of the width per light. The renderer's own ``render_linear`` shades it.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import numpy as np
 
 from afhfit.render import PreparedScene
 from afhfit.shading import geometry
+from afhfit.shading.base import WIDTH_PARTS
 
 
 def synthetic_prepared(size: int = 24, lights: int = 3, seed: int = 0, per_pixel: int = 2) -> PreparedScene:
@@ -30,7 +31,9 @@ def synthetic_prepared(size: int = 24, lights: int = 3, seed: int = 0, per_pixel
     hairs_behind = np.stack([rng.exponential(10.0, count) for _ in range(lights)], 1)
     strand_random = np.repeat(rng.uniform(size=count)[:, None], lights, 1)
     theta_r = np.repeat(theta_r[:, None], lights, 1)
-    geom = geometry(*(jnp.asarray(a, jnp.float32) for a in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind)))
+    # where fibres are in the way, some parts of the width still see the light (a shadow's edge)
+    lit_across = np.where((hair_count == 0)[..., None], 1.0, rng.uniform(size=hair_count.shape + (WIDTH_PARTS,)) < 0.2)
+    geom = geometry(*(jnp.asarray(a, jnp.float32) for a in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, lit_across)))
     alpha = np.zeros(size * size, np.float32)
     np.add.at(alpha, pixel, weight)
     return PreparedScene(

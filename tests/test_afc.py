@@ -317,7 +317,7 @@ def test_no_hairs_in_the_way_means_no_forward_scattering():
     g = geometry(0.3, -0.1, 2.0, 0.0)
     table, _ = shader.multiple_scattering_table(p)
     at = ds.lookup(table, g.theta_i)
-    path = ds.path_to_light(g.hair_count, at.a_f, at.beta_f2)
+    path = ds.path_to_light(g.hair_count, g.lit, at.a_f, at.beta_f2)
     np.testing.assert_array_equal(path.transmittance * (1.0 - path.direct_fraction), 0.0)  # (3, ...) * (...)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import hairs_in_the_way, lit_directly, own_segments
+from afhfit.render.shadow_rays import hairs_in_the_way, lit_across_width, lit_directly, own_segments
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
 DIAMETER = 0.01
@@ -47,10 +47,44 @@ def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
     assert lit_directly(groom, LIGHT, points, own_segments(groom, points, ids)).all()
 
 
-def test_hair_counts_are_zero_exactly_where_lit():
-    lit = np.array([True, False, False, True])
-    n = hairs_in_the_way(lit, np.array([0.7, 0.2, 3.5, 0.0]))
-    np.testing.assert_array_equal(n, [0.0, 1.0, 3.5, 0.0])
+def test_hair_counts_are_zero_exactly_where_the_whole_width_is_lit():
+    lit = np.array([[True, False, False, True, True], [True, False, False, True, False]])  # two parts of the width
+    n = hairs_in_the_way(lit, np.array([0.7, 0.2, 3.5, 0.0, 2.0]))
+    np.testing.assert_array_equal(n, [0.0, 1.0, 3.5, 0.0, 2.0])
+
+
+def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
+    """As below, with the camera at (0, 0, 10) and a fibre 0.2 in front of fibre 0 covering its
+    y < 0 half, the h > 0 one: the rays to the camera see the other half only; the parts' shares
+    of the seen width (prepare.seen_share) then put it all on the seen half."""
+    from afhfit.render.prepare import seen_share
+    from afhfit.render.shadow_rays import seen_across_width
+
+    r = 0.5 * DIAMETER
+    x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
+    groom = strands(np.stack([x, x + [0.0, -r, 0.2]]), DIAMETER)
+    point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
+    seen = seen_across_width(groom, np.array([0.0, 0.0, 10.0]), point, tangent, np.array([DIAMETER]),
+                             np.array([[0.0, 0.0, 1.0]]), own_segments(groom, point, np.zeros(1, np.int64)))
+    np.testing.assert_array_equal(seen[:, 0], [True, True, False, False])
+    np.testing.assert_array_equal(seen_share(seen), [[2.0, 2.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(seen_share(np.zeros((4, 2), bool)), np.ones((2, 4)))  # none seen: alike
+
+
+@pytest.mark.parametrize("aside, lit", [(-1.0, [True, True, False, False]), (1.0, [False, False, True, True]),
+                                        (3.0, [True, True, True, True])])
+def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
+    """Fibre 0 along x, seen from +z, lit from +z; a parallel fibre 0.2 toward the light, its
+    axis ``aside`` radii along y, covers y in [aside - 1, aside + 1] radii of fibre 0's width. The
+    camera's h runs along t x (toward the camera) = -y: y < 0 is the h > 0 half."""
+    r = 0.5 * DIAMETER
+    x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
+    groom = strands(np.stack([x, x + [0.0, aside * r, 0.2]]), DIAMETER)
+    point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
+    result = lit_across_width(groom, np.array([0.0, 0.0, -1.0]), point, tangent, np.array([DIAMETER]),
+                              np.array([[0.0, 0.0, 1.0]]), own_segments(groom, point, np.zeros(1, np.int64)))
+    assert result.shape == (4, 1)
+    np.testing.assert_array_equal(result[:, 0], lit)
 
 
 def test_agrees_with_mitsubas_intersector(tmp_path):

@@ -37,6 +37,7 @@ single = eqx.filter_jit(lambda shader, p, g: shader.single_scattering(p, g))
 radiance = eqx.filter_jit(lambda shader, p, g: shader.radiance(p, g))
 multiple = eqx.filter_jit(lambda shader, p, g: shader.multiple_scattering(p, g))
 components = eqx.filter_jit(research.scattering_components)
+direct = eqx.filter_jit(lambda shader, p, g: shader.direct_lobes(p, g))
 table_of = eqx.filter_jit(lambda shader, p: shader.multiple_scattering_table(p))
 
 
@@ -270,6 +271,61 @@ def test_symmetric_in_phi():
     shader = research.ResearchShader()
     np.testing.assert_allclose(single(shader, p, geometry(ti, tr, ph)),
                                single(shader, p, geometry(ti, tr, -ph)), rtol=1e-5, atol=1e-9)
+
+
+# ---------------------------------------------------------------- lit across the fibre's width
+
+
+def width_grid():
+    return np.meshgrid(np.linspace(-1.2, 1.2, 4), np.linspace(-1.2, 1.2, 4), np.linspace(-3.0, 3.0, 7), indexing="ij")
+
+
+def test_lit_evenly_the_direct_light_is_that_share_of_the_fibre_function():
+    """Every part of the width lit alike (share c): the direct lobes are c S_p cos(theta_i); a
+    visibility and its complement light together what the whole width lit does."""
+    ti, tr, ph = width_grid()
+    shader, p = research.ResearchShader(), params(cuticle_tilt=3.0)
+    whole = direct(shader, p, geometry(ti, tr, ph))
+    lobes = {name: np.moveaxis(np.asarray(f), -1, 0) * np.cos(ti) for name, f in components(p, geometry(ti, tr, ph)).items()}
+    even = direct(shader, p, geometry(ti, tr, ph, lit_across=np.full(ti.shape + (4,), 0.3)))
+    mask = np.broadcast_to([1.0, 0.0, 0.0, 1.0], ti.shape + (4,))
+    part, rest = (direct(shader, p, geometry(ti, tr, ph, lit_across=m)) for m in (mask, 1.0 - mask))
+    for name in research.LOBES:
+        np.testing.assert_allclose(whole[name], lobes[name], rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(even[name], 0.3 * lobes[name], rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(part[name] + rest[name], lobes[name], rtol=1e-5, atol=1e-8)
+    assert float(jnp.max(jnp.abs(part["r"] - rest["r"]))) > 0.1 * float(jnp.max(lobes["r"]))  # the parts differ
+
+
+def test_mirroring_the_view_mirrors_the_width():
+    """Mirroring the scene in the plane of the fibre and the camera negates phi and swaps the
+    two sides of the width (h -> -h): the direct light is the same."""
+    ti, tr, ph = width_grid()
+    lit = np.random.default_rng(3).uniform(size=ti.shape + (4,))
+    shader, p = research.ResearchShader(), params()
+    a = sum(direct(shader, p, geometry(ti, tr, ph, lit_across=lit)).values())
+    b = sum(direct(shader, p, geometry(ti, tr, -ph, lit_across=lit[..., ::-1])).values())
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-9)
+
+
+def test_the_primary_highlight_leaves_from_the_light_s_side_of_the_fibre():
+    """A fibre along x seen from +z, lit from the +y side: the mirror reflection is where the
+    normal halves the directions, on the fibre's +y half. The renderer's angles (render.geometry)
+    and shadow-ray origins (render.shadow_rays.seen_surface) put that half at h < 0 for the
+    shader: with only it lit, R keeps nearly all of its light; with the other, nearly none."""
+    from afhfit.render.geometry import shading_geometry
+    from afhfit.render.shadow_rays import seen_surface
+
+    tangent, to_camera = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]])
+    a = 1.0  # the light 57 degrees toward +y from the camera's direction
+    to_light = np.array([[0.0, np.sin(a), np.cos(a)]])
+    assert seen_surface(np.zeros((1, 3)), tangent, np.array([2.0]), to_camera, -0.5)[0, 1] > 0  # h < 0: +y
+    g = shading_geometry(tangent, to_camera, to_light, np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1, int))
+    shader, p = research.ResearchShader(), params(azimuthal_roughness=0.2, cuticle_tilt=0.0)
+    r = lambda lit: float(direct(shader, p, geometry(g.theta_i, g.theta_r, g.phi, lit_across=np.asarray(lit)[None, None]))["r"][1, 0, 0])  # noqa: E731
+    whole = r([1.0, 1.0, 1.0, 1.0])
+    assert r([1.0, 1.0, 0.0, 0.0]) > 0.95 * whole
+    assert r([0.0, 0.0, 1.0, 1.0]) < 0.05 * whole
 
 
 def test_flipping_the_fibre_flips_the_tilt():

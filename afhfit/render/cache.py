@@ -24,10 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from ..io.atomic import atomic_output
+from ..shading.base import WIDTH_PARTS
 from .fragments import Fragments
 
-FORMAT_VERSION = 2  # 1: the entries before they checked themselves (no metadata); bump on a change of layout
-FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "alpha")
+FORMAT_VERSION = 3  # 1: no metadata; 2: no parts of the width; bump on a change of layout
+FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "alpha", "seen_across")
+LIGHT_ROWS = 2 + WIDTH_PARTS  # one light's rows: hair_count, hairs_behind, lit_across (ShadingGeometry's meaning)
 RESERVED = ("__format__", "__kind__", "__key__", "__checksum__")
 
 
@@ -109,9 +111,15 @@ class Cache:
                          **{name: getattr(frags, name) for name in FRAGMENT_FIELDS})
 
     def load_counts(self, key: str) -> np.ndarray | None:
-        """One light's (2, F) hair counts: in front of each fragment (0: lit), and behind it."""
+        """One light's (LIGHT_ROWS, F) rows: the fibres in front of each fragment and behind it,
+        and whether each part of its width is lit."""
         data = self.load_arrays("counts", key, require=("counts",))
-        return None if data is None or data["counts"].ndim != 2 else data["counts"]
+        if data is None:
+            return None
+        if data["counts"].ndim != 2 or len(data["counts"]) != LIGHT_ROWS:
+            print(f"afhfit: cache entry {self.path('counts', key)} is damaged (shape {data['counts'].shape}); recomputing", file=sys.stderr)
+            return None
+        return data["counts"]
 
     def save_counts(self, key: str, counts: np.ndarray) -> None:
         self.save_arrays("counts", key, counts=counts)

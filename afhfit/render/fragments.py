@@ -78,6 +78,7 @@ class Fragments:
     strand_id: np.ndarray  # int32
     alpha: np.ndarray  # (H, W) float32, coverage before dropping light fragments
     stats: dict
+    seen_across: np.ndarray | None = None  # (WIDTH_PARTS, F) bool, which parts of the width the camera sees (prepare.py)
 
 
 def _take(record, which):

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..groom.strands import strand_random
-from ..shading.base import ShadingGeometry, geometry
+from ..shading.base import WIDTH_PARTS, ShadingGeometry, geometry
 from .padding import padded_rows, size_class
 
 
@@ -35,7 +35,7 @@ def _inclination(along, perp):
 
 
 @jax.jit
-def _shading_geometry(tangent, to_camera, to_lights, hair_count, hairs_behind, strand_random) -> ShadingGeometry:
+def _shading_geometry(tangent, to_camera, to_lights, strand_random, hair_count, hairs_behind, lit_across) -> ShadingGeometry:
     """The geometry of (F, 3) unit tangents and directions to the camera under (L, 3) unit
     directions toward the lights: theta_i, phi (F, L), theta_r (F, 1), and their trigonometry."""
     t = tangent[:, None, :]
@@ -51,21 +51,27 @@ def _shading_geometry(tangent, to_camera, to_lights, hair_count, hairs_behind, s
         hair_count=hair_count,
         strand_random=strand_random,
         hairs_behind=hairs_behind,
+        lit_across=lit_across,
     )
 
 
-def shading_geometry(tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.ndarray,
-                     hair_count: np.ndarray, hairs_behind: np.ndarray, strand_id: np.ndarray) -> ShadingGeometry:
+def shading_geometry(tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.ndarray, hair_count: np.ndarray,
+                     hairs_behind: np.ndarray, strand_id: np.ndarray, lit_across: np.ndarray | None = None) -> ShadingGeometry:
     """The :class:`ShadingGeometry` of F fragments under L lights, as float32 numpy arrays.
 
     ``tangent``, ``to_camera``: (F, 3) unit; ``to_lights``: (L, 3) unit, toward each light;
     ``hair_count``, ``hairs_behind``: (F, L), the fibres in front of each fragment and beyond it
-    along each light. theta_i, phi and the counts are (F, L); theta_r and strand_random (F, 1).
+    along each light; ``lit_across`` (F, L, WIDTH_PARTS): the share of the light reaching each
+    part of its width (default: clip(1 - hair_count) on the whole width). theta_i, phi and the
+    counts are (F, L); theta_r and strand_random (F, 1).
     """
     count = len(tangent)
     rows = size_class(count)
+    if lit_across is None:
+        lit_across = np.repeat(np.clip(1.0 - hair_count, 0.0, 1.0)[..., None], WIDTH_PARTS, axis=-1)
+    per_light = [padded_rows(a, rows) for a in (hair_count, hairs_behind, lit_across)]
     padded = _shading_geometry(
         padded_rows(tangent, rows), padded_rows(to_camera, rows), jnp.asarray(np.reshape(to_lights, (-1, 3)), jnp.float32),
-        padded_rows(hair_count, rows), padded_rows(hairs_behind, rows), padded_rows(strand_random(strand_id)[:, None], rows),
+        padded_rows(strand_random(strand_id)[:, None], rows), *per_light,
     )
     return jax.tree.map(lambda leaf: np.asarray(leaf)[:count], padded)

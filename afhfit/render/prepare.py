@@ -1,7 +1,8 @@
 """Everything about a scene that does not depend on the shading controls, computed once and cached.
 
 prepare_scene: groom -> fragments (visibility and coverage, fragments.py) -> per light the fibres
-between each fragment and the light, and behind it (shadow_rays.py, shadows.py) -> shading angles (geometry.py), placed on the
+between each fragment and the light, behind it, and which parts of its width the light reaches
+(shadow_rays.py, shadows.py) -> shading angles (geometry.py), placed on the
 local JAX devices with the fragment axis sharded. The fragments and each light's hair counts are
 cached on disk (cache.py: npz under $AFHFIT_CACHE, default ~/.cache/afhfit), keyed by everything they
 depend on: camera, groom (settings and file, or the arrays themselves), render settings, the
@@ -29,16 +30,16 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..errors import InputError
 from ..groom.strands import Groom
 from ..scene import Light, Scene
-from ..shading.base import ShadingGeometry
+from ..shading.base import WIDTH_PARTS, ShadingGeometry
 from . import camera as camera_module
 from . import fragments as fragments_module
 from . import shadow_rays as shadow_rays_module
 from . import shadows as shadows_module
-from .cache import Cache, cache_directory
+from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
-from .shadow_rays import hairs_in_the_way, lit_directly, own_segments, seen_surface
+from .shadow_rays import hairs_in_the_way, lit_across_width, own_segments, seen_across_width
 from .shadows import build_grid, grid_layout, look_up_counts, segments_in_front, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -94,12 +95,16 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     try:
         start = time.perf_counter()
         frags = cache.load_fragments(key) if cache else None
-        grids = {}
+        grids, segment = {}, None  # segment: each fragment's segment, which its rays step over
         if frags is None:
             g = loaded.groom()
             grids = {j: beside.submit(shadow_grid, g, lights[j].direction, settings.shadow_resolution) for j in missing}
             with progress(f"visibility of {g.n_strands} strands at {scene.camera.width}x{scene.camera.height}", is_big(g)):
                 frags = rasterise(scene.camera, g, settings.antialias, settings.min_weight)
+                segment = own_segments(g, frags.position, frags.strand_id)
+                seen = seen_across_width(g, scene.camera.origin, frags.position, frags.tangent, frags.diameter,
+                                         direction_to_camera(scene.camera, frags.position), segment)
+                frags = dataclasses.replace(frags, seen_across=seen)
             for grid in grids.values():  # not started yet: built below on every core, and culled
                 grid.cancel()
             if cache:
@@ -110,10 +115,8 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         if missing:
             g = loaded.groom()
 
-            # where the shadow rays start: the fibre's surface the camera sees, and its segment
-            seen = seen_surface(frags.position, frags.tangent, frags.diameter,
-                                direction_to_camera(scene.camera, frags.position))
-            segment = own_segments(g, frags.position, frags.strand_id)
+            to_camera = direction_to_camera(scene.camera, frags.position)
+            segment = own_segments(g, frags.position, frags.strand_id) if segment is None else segment
 
             def counts_toward(j):
                 # one light-space layout serves the grid (of the whole groom: the counts behind
@@ -122,8 +125,9 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
                 grid = built if built is not None else build_grid(g, layout)
                 in_front, behind = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_directly(g, lights[j].direction, seen, segment, segments_in_front(g, layout, frags.position))
-                return np.stack([hairs_in_the_way(lit, in_front), behind])
+                lit = lit_across_width(g, lights[j].direction, frags.position, frags.tangent, frags.diameter,
+                                       to_camera, segment, segments_in_front(g, layout, frags.position))
+                return np.concatenate([np.stack([hairs_in_the_way(lit, in_front), behind]), lit])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
                 for j, count in zip(missing, pool.map(counts_toward, missing)):
@@ -137,11 +141,22 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
 
     start = time.perf_counter()
     to_lights = -np.stack([light.direction for light in lights])
-    per_light = np.stack(counts, axis=-1) if counts else np.zeros((2, len(frags.weight), 0))  # (2, F, L)
+    per_light = np.stack(counts, axis=-1) if counts else np.zeros((LIGHT_ROWS, len(frags.weight), 0))  # (rows, F, L)
+    lit_across = np.moveaxis(per_light[2:], 0, -1) * seen_share(frags.seen_across)[:, None, :]  # (F, L, parts)
     geometry = shading_geometry(frags.tangent, direction_to_camera(scene.camera, frags.position), to_lights,
-                                per_light[0], per_light[1], frags.strand_id)
+                                per_light[0], per_light[1], frags.strand_id, lit_across)
     timings["angles_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
+
+
+def seen_share(seen_across: np.ndarray) -> np.ndarray:
+    """(F, WIDTH_PARTS): each part's share of the width the camera sees, times WIDTH_PARTS (1 on
+    every part where the rays see none: the fragment's weight says the camera sees some of it,
+    the rays cannot say which). ShadingGeometry.lit_across is the light reaching each part times
+    this, so that the shaders average over the parts the camera sees."""
+    seen = seen_across.T.astype(np.float32)
+    total = seen.sum(axis=1, keepdims=True)
+    return np.where(total > 0, WIDTH_PARTS * seen / np.maximum(total, 1.0), 1.0).astype(np.float32)
 
 
 def select_lights(scene: Scene, light_names) -> tuple[Light, ...]:
@@ -246,7 +261,7 @@ def scene_key(scene: Scene, groom: GroomSource) -> str:
     return _digest(
         np.concatenate([camera.origin, camera.target, camera.up]).astype(np.float64).tobytes(),
         f"{camera.fov!r}:{camera.width}:{camera.height}",
-        f"{settings.antialias}:{settings.min_weight!r}:{settings.shadow_resolution}",
+        f"{settings.antialias}:{settings.min_weight!r}:{settings.shadow_resolution}:{WIDTH_PARTS}",
         groom.identity(),
         *(Path(m.__file__).read_bytes() for m in (camera_module, fragments_module, shadows_module, shadow_rays_module)),
     )

@@ -31,6 +31,7 @@ the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's r
 from __future__ import annotations
 
 import ctypes
+import math
 import ctypes.util
 import functools
 from pathlib import Path
@@ -38,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..groom.strands import Groom
+from ..shading.base import WIDTH_PARTS
 from .shadows import grid_layout, segment_starts, segments_in_front
 
 STEP_OVER = 1e-6  # world units past a stepped-over hit
@@ -131,7 +133,7 @@ class RibbonScene:
 
     def first_hits(self, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The first triangle (its index, -1 if none) each ray origin + t direction, t in [0, inf),
-        meets, and its t; rays from (N, 3) ``origin``, all along ``direction`` (3,)."""
+        meets, and its t; rays from (N, 3) ``origin`` along ``direction``, (3,) for all or (N, 3)."""
         n = len(origin)
         packets = max(1, -(-n // LANES))
         words = np.zeros(packets * PACKET_WORDS + LANES, np.float32)
@@ -140,7 +142,8 @@ class RibbonScene:
         lanes = np.zeros((3, packets * LANES), np.float32)
         lanes[:, :n] = origin.T
         rays[:, 0:3] = lanes.reshape(3, packets, LANES).transpose(1, 0, 2)
-        rays[:, 4:7] = np.asarray(direction, np.float32)[None, :, None]
+        lanes[:, :n] = np.broadcast_to(np.asarray(direction, np.float32), (n, 3)).T
+        rays[:, 4:7] = lanes.reshape(3, packets, LANES).transpose(1, 0, 2)
         rays[:, TFAR] = 1e37  # as embreex: no end
         ids = rays.view(np.uint32)
         ids[:, MASK] = INVALID_ID  # every mask bit: the ray meets every geometry
@@ -158,9 +161,11 @@ class RibbonScene:
         return np.where(missed, -1, primitive), rays[:, TFAR].reshape(-1)[:n].copy()
 
 
-def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fibre_ribbons(groom: Groom, direction: np.ndarray | None, first: np.ndarray | None = None,
+                  viewpoint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The segments starting at points ``first`` (default: all, as shadows.segment_starts) as
-    ribbons facing the light travelling along ``direction``.
+    ribbons facing the light travelling along ``direction``, or, with ``viewpoint`` instead, facing
+    that point (the camera: each point's ribbon across the direction it is seen along).
 
     Returns vertices (2Q, 3) float32 for the Q points those segments use (point k at
     p_k + r_k b_k, then every p_k - r_k b_k), triangles (2G, 3) int32 (two per segment) and the
@@ -168,7 +173,6 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
     segments, whether they are among ``first`` or not, so a culled groom's ribbons are the whole
     groom's.
     """
-    w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
     is_start = np.zeros(groom.n_points + 1, bool)  # a spare False: the point after the last
     is_start[segment_starts(groom)] = True
     first = np.flatnonzero(is_start) if first is None else first
@@ -179,6 +183,9 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
     # per coordinate, in float64: the sum of a point's segments, the one it starts and the one it
     # ends (the mean direction), then b = t x w normalised
     p = groom.points[point].T.astype(np.float64)
+    w = (np.asarray(direction, np.float64)[:, None] if viewpoint is None
+         else p - np.asarray(viewpoint, np.float64)[:, None])  # (3, 1) or (3, Q)
+    w = np.broadcast_to(w / np.linalg.norm(w, axis=0), p.shape)
     after, before = is_start[point], is_start[point - 1]  # is_start[-1], the spare, is False
     tangent = np.zeros_like(p)
     tangent[:, after] = groom.points[point[after] + 1].T - p[:, after]
@@ -187,10 +194,13 @@ def fibre_ribbons(groom: Groom, direction: np.ndarray, first: np.ndarray | None 
                        tangent[0] * w[1] - tangent[1] * w[0]])
     length = np.sqrt(across[0] * across[0] + across[1] * across[1] + across[2] * across[2])
     # a fibre along the light: any direction across the light will do, its band is a point anyway
-    fallback = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
     along_light = length <= 1e-12
     across = across / np.maximum(length, 1e-30)
-    across[:, along_light] = (fallback / np.linalg.norm(fallback))[:, None]
+    if along_light.any():
+        w_along = w[:, along_light].T
+        helper = np.where(np.abs(w_along[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        fallback = np.cross(w_along, helper)
+        across[:, along_light] = (fallback / np.linalg.norm(fallback, axis=1, keepdims=True)).T
     half_width = 0.5 * groom.diameters[point].astype(np.float64) * across
     vertices = np.concatenate([p + half_width, p - half_width], axis=1).T.astype(np.float32)
     a, b, q = vertex[first], vertex[first + 1], len(point)
@@ -214,16 +224,50 @@ def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> n
     return nearest
 
 
-def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray) -> np.ndarray:
-    """The point of each fibre the camera sees in the middle of its width (h = 0): the axis point
-    moved by the radius toward the camera, across the fibre. Mitsuba's shadow ray starts where its
+def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray,
+                 h: float = 0.0) -> np.ndarray:
+    """The point of each fibre the camera sees at offset ``h`` across its width (the research
+    shader's h: +1 on the side of t x the camera's direction, research.visibility_across): the
+    axis point moved by the radius to the surface there. Mitsuba's shadow ray starts where its
     camera ray met the fibre; from the axis, a fibre touching this one on the camera's side would
     block light it does not block (front light on the wig: 49.7% of the visible weight lit from the
-    axis, 53.6% from here, 52.8% by Mitsuba's own rays from its hits)."""
+    axis, 53.6% from h = 0, 52.8% by Mitsuba's own rays from its hits)."""
     t = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
-    across = to_camera - np.sum(to_camera * t, axis=1, keepdims=True) * t
-    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
-    return (position + 0.5 * diameter[:, None] * across).astype(np.float32)
+    toward = to_camera - np.sum(to_camera * t, axis=1, keepdims=True) * t
+    toward /= np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-12)
+    surface = math.sqrt(1.0 - h * h) * toward + h * np.cross(t, toward)
+    return (position + 0.5 * diameter[:, None] * surface).astype(np.float32)
+
+
+def lit_across_width(groom: Groom, direction: np.ndarray, position: np.ndarray, tangent: np.ndarray,
+                     diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray,
+                     first: np.ndarray | None = None) -> np.ndarray:
+    """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
+    the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
+    (:func:`across_width`, :func:`lit_directly`, one ray-tracing structure for all).
+
+    Why per part: the light a fibre passes on under a light from behind or beside leaves it
+    mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
+    from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
+    has what one, two, four and eight parts measured).
+    """
+    cast = lambda origin, segment: lit_directly(groom, direction, origin, segment, first)  # noqa: E731
+    return across_width(cast, position, tangent, diameter, to_camera, own_segment)
+
+
+def seen_across_width(groom: Groom, camera_origin: np.ndarray, position: np.ndarray, tangent: np.ndarray,
+                      diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+    """Whether the camera sees each of the WIDTH_PARTS parts of each fibre's width: (WIDTH_PARTS,
+    F) bool, by a ray from the middle of each part to the camera (:func:`seen_directly`).
+
+    A fragment's weight is the share of its fibre the fibres in front leave uncovered
+    (fragments.py), but which part of the width they cover matters: under a light beside the
+    camera the fibres that cover a part also shadow it, so the parts the camera sees are lit
+    more than the width on average (on the 100k wig under ``front``, weighing every part alike
+    put the direct light at 0.91-0.96x Mitsuba's, the parts seen 1.01-1.06x).
+    """
+    cast = lambda origin, segment: seen_directly(groom, camera_origin, origin, segment)  # noqa: E731
+    return across_width(cast, position, tangent, diameter, to_camera, own_segment)
 
 
 def lit_directly(groom: Groom, direction: np.ndarray, origin: np.ndarray, own_segment: np.ndarray,
@@ -240,15 +284,32 @@ def lit_directly(groom: Groom, direction: np.ndarray, origin: np.ndarray, own_se
     """
     if first is None:
         first = segments_in_front(groom, grid_layout(groom, direction, CULL_RESOLUTION), origin)
-    vertices, triangles, triangle_segment = fibre_ribbons(groom, direction, first)
-    scene = RibbonScene(vertices, triangles)
     w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    return unblocked(groom, fibre_ribbons(groom, w, first), origin, -w, own_segment)
+
+
+def seen_directly(groom: Groom, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+    """Whether the ray from each point ``origin`` of a fibre to the camera at ``camera_origin``
+    leaves the groom without meeting another fibre (against ribbons facing the camera); (F,)
+    bool, ``own_segment`` as in :func:`lit_directly`."""
+    toward = np.asarray(camera_origin, np.float64)[None, :] - origin.astype(np.float64)
+    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
+    return unblocked(groom, fibre_ribbons(groom, None, viewpoint=camera_origin), origin, toward, own_segment)
+
+
+def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+    """Whether each ray from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) meets no
+    triangle of ``ribbons`` (fibre_ribbons) but those of its own segment and the two beside it on
+    its strand, which it steps over."""
+    vertices, triangles, triangle_segment = ribbons
+    scene = RibbonScene(vertices, triangles)
+    toward = np.broadcast_to(np.asarray(toward, np.float64), origin.shape)
     strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
     origin = origin.astype(np.float64)
     lit = np.zeros(len(origin), bool)
     open_rays = np.arange(len(origin))
     for _ in range(MAX_STEPS):
-        primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), -w)
+        primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), toward[open_rays])
         blocked = primitive >= 0
         lit[open_rays[~blocked]] = True
         segment = triangle_segment[np.maximum(primitive, 0)]
@@ -257,15 +318,25 @@ def lit_directly(groom: Groom, direction: np.ndarray, origin: np.ndarray, own_se
         open_rays, distance = open_rays[own], distance[own].astype(np.float64)
         if open_rays.size == 0:
             break
-        origin[open_rays] -= (distance + STEP_OVER)[:, None] * w
+        origin[open_rays] += (distance + STEP_OVER)[:, None] * toward[open_rays]
     lit[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
     return lit
 
 
+def across_width(cast, position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray,
+                 own_segment: np.ndarray) -> np.ndarray:
+    """``cast(origin, own_segment)`` (a ray test, (N,) bool) from the middle of each of the
+    WIDTH_PARTS equal parts of each fibre's width as the camera sees it, from h = -1 to 1
+    (:func:`seen_surface`), in one call: (WIDTH_PARTS, F) bool."""
+    middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
+    origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
+    return cast(origin, np.tile(own_segment, WIDTH_PARTS)).reshape(WIDTH_PARTS, len(position))
+
+
 def hairs_in_the_way(lit: np.ndarray, grid_count: np.ndarray) -> np.ndarray:
-    """The hair count n of each fragment, as Dual Scattering reads it: 0 where its shadow ray
-    leaves the groom (directFraction = clip(1 - n) = 1), and where the ray is blocked at least
-    one fibre, the light-space grid's count otherwise (directFraction 0). The ray decides
-    *whether* a fibre is in the way; the grid, whose counts agree with ray-cast ones on average,
-    says how many (counting every crossing by ray would cost a cast per fibre crossed)."""
-    return np.where(lit, 0.0, np.maximum(grid_count, 1.0)).astype(np.float32)
+    """The hair count n of each fragment, as Dual Scattering reads it: 0 where every shadow ray
+    across its width (``lit``, (WIDTH_PARTS, F): lit_across_width) leaves the groom, and where one is
+    blocked at least one fibre, the light-space grid's count otherwise. The rays decide *whether*
+    a fibre is in the way; the grid, whose counts agree with ray-cast ones on average, says how
+    many (counting every crossing by ray would cost a cast per fibre crossed)."""
+    return np.where(lit.all(axis=0), 0.0, np.maximum(grid_count, 1.0)).astype(np.float32)

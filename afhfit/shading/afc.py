@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
 from . import dual_scattering as ds
-from .base import ShadingGeometry, broadcast_geometry, channels, computed_apart
+from .base import ShadingGeometry, broadcast_geometry, channels, computed_apart, directly_lit
 from ..errors import InputError
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 from .lobes import (
@@ -519,7 +519,7 @@ class AFCShader(ds.DualScatteringShader):
         geom = broadcast_geometry(geom)
         table, inverse_energy = self.multiple_scattering_table(params) if table is None else table
         at, inverse_energy = ds.lookup((table, inverse_energy), geom.theta_i)
-        path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
+        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2)
         theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
         inverse_cos2_theta_d = geom.inverse_cos2_theta_d
 
@@ -547,7 +547,7 @@ def _radiance_jvp(shader: AFCShader, primals, tangents):
         raise NotImplementedError("the AFC shader's radiance is differentiable in its controls, not in its geometry")
     d_params, d_table = _instantiate(d_params, params), _instantiate(d_table, table)
     # ds.DualScatteringShader.radiance, each part computed once with its tangent
-    combine = lambda f: ds.combine_single(f, geom.hair_count, geom.cos_theta_i)  # noqa: E731 (linear in f)
+    combine = lambda f: directly_lit(f, geom)  # noqa: E731 (linear in f)
     radiance = combine(shader.single_scattering(params, geom))
     tangent = combine(pseudo_scattering_tangent(params.single, d_params.single, geom, shader.single))
     if shader.multiple:

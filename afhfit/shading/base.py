@@ -16,6 +16,7 @@ layout to its per-pixel sums; only ``afhfit.scattering`` returns the CONTRACT's 
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -32,6 +33,11 @@ jax.config.update("jax_default_matmul_precision", "highest")
 
 
 DEEP_VOLUME = 1e4  # fibres behind a point that make the volume beneath it semi-infinite to the light
+# The fibre's width as the camera sees it (offset h in [-1, 1]) in equal parts, each lit as its own
+# shadow ray finds it (render/shadow_rays.lit_across_width, research.visibility_across). On the
+# 100k wig, the direct light under back_left / top_back against Mitsuba's: one part 1.35x / 1.36x,
+# two 1.16x / 1.23x, four 1.07x / 1.14x, eight 1.10x (back_left).
+WIDTH_PARTS = 4
 
 
 class ShadingGeometry(eqx.Module):
@@ -45,24 +51,37 @@ class ShadingGeometry(eqx.Module):
     theta_i: Float[Array, "..."]
     theta_r: Float[Array, "..."]
     phi: Float[Array, "..."]
-    hair_count: Float[Array, "..."]  # fibres between the point and the light (0: lit directly)
+    hair_count: Float[Array, "..."]  # fibres between the point and the light where they block it (0: none)
+    # the light reaching each WIDTH_PARTS-th of the fibre's width, per unit of the width the camera
+    # sees there (render/prepare.seen_share: a part the camera does not see weighs 0, and the
+    # parts it sees make up for it): the shaders average over the parts, and its mean is directFraction
+    lit_across: Float[Array, "... parts"]
     hairs_behind: Float[Array, "..."]  # fibres beyond the point along the light (DEEP_VOLUME: the model's)
     strand_random: Float[Array, "..."]  # uniform in [0, 1), fixed per strand (glint angles)
     cos_theta_i: Float[Array, "..."]
     inverse_cos2_theta_d: Float[Array, "..."]  # 1 / cos^2(theta_d), floored (lobes.inverse_cos2)
     cos_half_phi: Float[Array, "..."]  # max(cos(phi / 2), 0): float32 pi exceeds pi
 
+    @property
+    def lit(self):
+        """The share of the fibre's width the light reaches unblocked: the model's directFraction."""
+        return jnp.mean(self.lit_across, axis=-1)
 
-def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None) -> ShadingGeometry:
+
+def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None, lit_across=None) -> ShadingGeometry:
     """A :class:`ShadingGeometry` from array-likes (defaults: lit directly, middle glint angle,
-    a volume of fibres beneath as deep as Dual Scattering's semi-infinite one)."""
+    a volume of fibres beneath as deep as Dual Scattering's semi-infinite one). ``lit_across``
+    (..., WIDTH_PARTS) defaults to the model's real-time blend of the count, clip(1 - n), on the
+    whole width."""
     hairs_behind = DEEP_VOLUME if hairs_behind is None else hairs_behind
     theta_i, theta_r, phi, hair_count, strand_random, hairs_behind = (
         jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind)
     )
+    if lit_across is None:
+        lit_across = jnp.repeat(jnp.clip(1.0 - hair_count, 0.0, 1.0)[..., None], WIDTH_PARTS, axis=-1)
     return ShadingGeometry(
-        theta_i=theta_i, theta_r=theta_r, phi=phi, hair_count=hair_count, hairs_behind=hairs_behind,
-        strand_random=strand_random,
+        theta_i=theta_i, theta_r=theta_r, phi=phi, hair_count=hair_count, lit_across=jnp.asarray(lit_across),
+        hairs_behind=hairs_behind, strand_random=strand_random,
         cos_theta_i=jnp.cos(theta_i),
         inverse_cos2_theta_d=inverse_cos2(0.5 * (theta_r - theta_i)),
         cos_half_phi=jnp.maximum(jnp.cos(0.5 * phi), 0.0),
@@ -70,9 +89,13 @@ def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_beh
 
 
 def broadcast_geometry(geom: ShadingGeometry) -> ShadingGeometry:
-    """Every field of ``geom`` broadcast to their common shape, so that :func:`channels` lines
-    the channel axis up in front of all of them."""
-    return ShadingGeometry(*jnp.broadcast_arrays(*jax.tree.leaves(geom)))
+    """Every field of ``geom`` broadcast to their common shape (``lit_across`` to it and its
+    parts), so that :func:`channels` lines the channel axis up in front of all of them."""
+    fields = {f.name: getattr(geom, f.name) for f in dataclasses.fields(geom)}
+    across = fields.pop("lit_across")
+    shape = jnp.broadcast_shapes(jnp.shape(across)[:-1], *(jnp.shape(a) for a in fields.values()))
+    return ShadingGeometry(lit_across=jnp.broadcast_to(across, shape + jnp.shape(across)[-1:]),
+                           **{name: jnp.broadcast_to(a, shape) for name, a in fields.items()})
 
 
 def channels(rgb, points):
@@ -92,6 +115,12 @@ def computed_apart(table):
     rows = table.reshape(table.shape[0], -1)
     identity = jnp.eye(rows.shape[1], dtype=rows.dtype)
     return jnp.matmul(rows, identity, precision=jax.lax.Precision.HIGHEST).reshape(table.shape)
+
+
+def directly_lit(f, geom: ShadingGeometry):
+    """f cos(theta_i) lit: the single scattering ``f`` (channels first) as the light reaching
+    the share ``lit`` of the fibre unblocked makes it shine (the model's directFraction)."""
+    return geom.lit * f * geom.cos_theta_i
 
 
 class AbstractShader(eqx.Module):
@@ -125,15 +154,20 @@ class AbstractShader(eqx.Module):
         return {"single": self.single_scattering(params, geom)}
 
     def direct_lobes(self, params, geom: ShadingGeometry) -> dict[str, Float[Array, "3 ..."]]:
-        """Each lobe of ``single_scattering_lobes`` lit directly by the light, through
-        dual_scattering.combine_single: the function by which ``radiance`` lights the single
-        scattering (a shader that lights it otherwise overrides this). They sum to the directly
-        lit part of ``radiance``."""
-        from . import dual_scattering as ds  # it builds on this module
-
+        """Each lobe of ``single_scattering_lobes`` lit directly by the light: f_s cos(theta_i)
+        times the share of the fibre the light reaches (``geom.lit``). They sum to
+        :meth:`direct_single`, the directly lit part of ``radiance``. A shader that resolves where
+        across the fibre's width its light leaves (the research shader) weighs each part of the
+        width by its own visibility instead, and overrides both."""
         geom = broadcast_geometry(geom)
         lobes = self.single_scattering_lobes(params, geom)
-        return {name: ds.combine_single(f, geom.hair_count, geom.cos_theta_i) for name, f in lobes.items()}
+        return {name: directly_lit(f, geom) for name, f in lobes.items()}
+
+    def direct_single(self, params, geom: ShadingGeometry) -> Float[Array, "3 ..."]:
+        """The single scattering lit directly by the light, f_s cos(theta_i) lit: the sum of
+        :meth:`direct_lobes`."""
+        geom = broadcast_geometry(geom)
+        return directly_lit(self.single_scattering(params, geom), geom)
 
     def multiple_radiance(self, params, geom: ShadingGeometry, table=None) -> Float[Array, "3 ..."] | None:
         """The rest of ``radiance`` beside the directly lit single scattering (``direct_lobes``),

@@ -293,18 +293,13 @@ class PathToLight(eqx.Module):
     variance: Float[Array, "3 ..."]  # sigma_f^2 = n beta_f^2
 
 
-def direct_fraction(hair_count):
-    """directFraction: 1 for a point lit directly (n = 0), blending to 0 at n >= 1 (the real-time
-    form of the model's shadow ray, so that images vary continuously with the counts)."""
-    return jnp.clip(1.0 - hair_count, 0.0, 1.0)
-
-
-def path_to_light(hair_count, a_f, beta_f2) -> PathToLight:
-    """T_f, sigma_f^2 and directFraction (:func:`direct_fraction`) for n = hair_count fibres in the way."""
+def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
+    """T_f, sigma_f^2 for n = hair_count fibres in the way, and directFraction = ``lit``, the
+    share of the fibre the light reaches unblocked (ShadingGeometry.lit)."""
     n = hair_count
     log_a_f = jnp.log(jnp.maximum(a_f, 1e-30))  # a_f = 0: T_f = 0 for n > 0, 1 for n = 0
     return PathToLight(
-        direct_fraction=direct_fraction(n),
+        direct_fraction=lit,
         transmittance=jnp.exp(n * log_a_f),
         variance=n * beta_f2,
     )
@@ -342,27 +337,22 @@ def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
     F_scatter = T_f (1 - directFraction) d_f (f_s_scatter + pi d_b f_back_scatter)
     result = (F_direct + F_scatter) cos(theta_i)
 
-    less its single-scattering term directFraction f_s_direct cos(theta_i) (combine_single), so
+    less its single-scattering term directFraction f_s_direct cos(theta_i) (base.directly_lit), so
     that the two parts can be computed, tested and switched off apart. The pseudo code weighs
-    F_scatter by T_f - directFraction; with a shadow ray (directFraction 0 or 1, T_f = 1 when it
-    is 1) the two are equal, and for the fractional counts of the blend T_f (1 - directFraction)
-    stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop without vector
+    F_scatter by T_f - directFraction; with one shadow ray (directFraction 0 or 1, T_f = 1 when
+    it is 1) the two are equal, and where rays across the fibre's width disagree (directFraction
+    1/2, behind n >= 1 fibres) T_f (1 - directFraction) is the blocked half's: it stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop without vector
     instructions: 4x slower, measured).
 
     ``f_back`` is f_back_direct where the point is lit (n = 0) and f_back_scatter behind n >= 1
     fibres: one lobe of variance sigma_b^2 + sigma_f^2 (sigma_f^2 = n beta_f^2 vanishes at n = 0)
-    serves both, since the renderer's counts are 0 or >= 1 (a fractional count blends the two
-    with the spread of its own n). One evaluation, not two: the lobe is most of the model's cost.
+    serves both (a point lit on half its width takes the blocked half's spread for both halves).
+    One evaluation, not two: the lobe is most of the model's cost.
     """
     direct = path.direct_fraction
     back_weight = DENSITY_BACK * (direct + path.transmittance * (1.0 - direct) * DENSITY_FRONT * math.pi)
     scattered = path.transmittance * (1.0 - direct) * DENSITY_FRONT * f_scatter
     return (back_weight * f_back + scattered) * cos_theta_i
-
-
-def combine_single(f_direct, hair_count, cos_theta_i):
-    """Without multiple scattering: the directly lit share of the single scattering, f_s cos(theta_i)."""
-    return direct_fraction(hair_count) * f_direct * cos_theta_i
 
 
 class DualScatteringShader(AbstractShader):
@@ -372,7 +362,7 @@ class DualScatteringShader(AbstractShader):
 
     def radiance(self, params, geom: ShadingGeometry, table=None):
         geom = broadcast_geometry(geom)
-        single = combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
+        single = self.direct_single(params, geom)
         return single + self.multiple_scattering(params, geom, table) if self.multiple else single
 
     @abc.abstractmethod

@@ -7,7 +7,7 @@ viewer, phi their relative azimuth (0: viewer on the light's side, front lit; pi
     f = D(phi) (f_diffuse + f_specular + f_secondary) + f_rim,    radiance = directFraction f cos(theta_i)
 
 - Kajiya-Kay diffuse (Kajiya and Kay 1989): radiance K_d sin(T, L) = K_d cos(theta_i), so
-  f_diffuse = C_d I_d and the cos(theta_i) is the one every term gets from combine_single.
+  f_diffuse = C_d I_d and the cos(theta_i) is the one every term gets from base.directly_lit.
 - Kajiya-Kay specular: cos^p of the angle between the view and the mirror cone theta_r = -theta_i
   of the light, cos(theta_i + theta_r) = sin(T,L) sin(T,E) - (T.L)(T.E) in fibre angles; a shifted
   tangent (the production "specular shift") moves the cone to theta_h = shift:
@@ -27,7 +27,6 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from . import dual_scattering as ds
 from .base import AbstractShader, ShadingGeometry, broadcast_geometry, channels
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
 
@@ -86,7 +85,7 @@ def positive_power(x, p):
 
 
 def kajiya_kay_diffuse(color, intensity):
-    """f_diffuse = C_d I_d: Kajiya-Kay's K_d sin(T, L) once combine_single applies cos(theta_i)."""
+    """f_diffuse = C_d I_d: Kajiya-Kay's K_d sin(T, L) once base.directly_lit applies cos(theta_i)."""
     return color * intensity
 
 
@@ -164,7 +163,7 @@ class ProductionShader(AbstractShader):
 
     def radiance(self, params: ProductionParams, geom: ShadingGeometry, table=None):
         geom = broadcast_geometry(geom)
-        return ds.combine_single(self.single_scattering(params, geom), geom.hair_count, geom.cos_theta_i)
+        return self.direct_single(params, geom)
 
 
 # ---------------------------------------------------------------- preset values

@@ -11,7 +11,7 @@ controls mean what Mitsuba's mean), whose eval, for a camera ray at offset h, is
 sum_p M_p A_p N_p with no cosine, the radiance per unit irradiance of a directional light
 (afhfit/reference/fibre.py; checked against Mitsuba renders of a single fibre). Mitsuba
 parametrises h, A_p, gamma_t and the cuticle tilt by the *camera's* direction, and the camera
-samples h uniformly, so with the renderer's radiance S cos(theta_i) (combine_single):
+samples h uniformly, so with the renderer's radiance S cos(theta_i) (base.directly_lit):
 
     S(theta_i, theta_r, phi) cos(theta_i)
         = 1/2 int_{-1}^{1} sum_p M_p(theta_r + k_p alpha, theta_i) A_p(h, theta_r) N_p(phi - Phi(p, h, theta_r)) dh,
@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dual_scattering as ds
-from .base import ShadingGeometry, broadcast_geometry
+from .base import WIDTH_PARTS, ShadingGeometry, broadcast_geometry
 from .lobes import deon_longitudinal as longitudinal  # M_p: d'Eon et al. 2011's lobe
 from .lobes import fold_inclination
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
@@ -57,6 +57,8 @@ LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: t
 TILT_ROTATION = (-2.0, 1.0, 4.0, 0.0)  # theta_r' = theta_r + k_p alpha (Mitsuba's reframe_with_scales)
 H_NODES = 32  # Gauss-Legendre nodes over the camera's offset h in [-1, 1] (16: up to 15% off Mitsuba at grazing views, 24: 2%, 32: 0.5%)
 _H, _H_WEIGHTS = np.polynomial.legendre.leggauss(H_NODES)
+# node j in part q of the width (WIDTH_PARTS equal parts of [-1, 1]): one-hot (parts, H)
+_PART_OF_NODE = np.eye(WIDTH_PARTS)[:, np.minimum(((_H + 1.0) * WIDTH_PARTS / 2.0).astype(int), WIDTH_PARTS - 1)]
 SQRT_PI_OVER_8 = math.sqrt(math.pi / 8.0)
 RATIO_FLOOR = 1e-18  # of 1 - T f in attenuations (its square stays a normal float32)
 COS_THETA_I_FLOOR = 1e-6  # S = (S cos theta_i) / cos theta_i: finite at exact grazing (float32 cos(pi/2) < 0)
@@ -268,24 +270,35 @@ def fibre_crossing(params: ResearchParams, theta) -> FibreCrossing:
     return FibreCrossing(jnp.asarray(0.5 * _H_WEIGHTS, dtype), attenuation, absorbed, exits)
 
 
-def azimuthal_factors(params: ResearchParams, crossing: FibreCrossing, phi):
-    """1/2 int A_p(h) N_p(phi - Phi(p, h)) dh for every p, the residual's N = 1/(2 pi): (..., P, 3)."""
+def azimuthal_factors(params: ResearchParams, crossing: FibreCrossing, phi, visibility=None):
+    """1/2 int A_p(h) N_p(phi - Phi(p, h)) V(h) dh for every p, the residual's N = 1/(2 pi):
+    (..., P, 3). V(h) (..., H): the share of the light reaching the offset h (1 if None)."""
     s = logistic_scale(params.azimuthal_roughness)
     n = azimuthal(jnp.asarray(phi)[..., None, None], crossing.exit_azimuth, s)  # (..., H, 3 lobes)
     n = jnp.concatenate([n, jnp.full(n.shape[:-1] + (1,), 1.0 / (2.0 * math.pi), n.dtype)], axis=-1)
-    return jnp.einsum("h,...hp,...hpc->...pc", crossing.weight, n, crossing.attenuation)
+    weight = crossing.weight if visibility is None else crossing.weight * visibility
+    return jnp.einsum("...h,...hp,...hpc->...pc", weight, n, crossing.attenuation)
 
 
-def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=frozenset(LOBES)):
+def visibility_across(geom: ShadingGeometry):
+    """V(h_j) at the quadrature's nodes (..., H): the share of the light reaching the part of the
+    fibre's width each node lies in (``geom.lit_across``; the renderer casts a shadow ray from
+    each part, from where the camera ray meets the fibre, as Mitsuba's path tracer does)."""
+    return jnp.einsum("...q,qh->...h", geom.lit_across, jnp.asarray(_PART_OF_NODE, geom.lit_across.dtype))
+
+
+def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=frozenset(LOBES), lit_across=False):
     """{lobe: intensity M_p (A_p N_p h-averaged) / cos(theta_i)} for the lobes asked for: the terms
     of S, RGB (..., 3) as the quadrature over h lays them out (single_scattering moves the channels
-    first). h, A_p and the tilt are the camera's (theta_r), as in Mitsuba's eval."""
+    first). h, A_p and the tilt are the camera's (theta_r), as in Mitsuba's eval. ``lit_across``:
+    each offset h weighed by the share of the light reaching it (:func:`visibility_across`), the
+    single scattering lit directly."""
     geom = broadcast_geometry(geom)
     crossing = fibre_crossing(params, geom.theta_r)
     variance = longitudinal_variance(params.longitudinal_roughness)
     m = lobe_longitudinals(geom.theta_i, geom.theta_r, params.cuticle_tilt, variance)  # (..., P)
     m = m / jnp.maximum(geom.cos_theta_i, COS_THETA_I_FLOOR)[..., None]  # S, not S cos(theta_i)
-    n = azimuthal_factors(params, crossing, geom.phi)  # (..., P, 3)
+    n = azimuthal_factors(params, crossing, geom.phi, visibility_across(geom) if lit_across else None)  # (..., P, 3)
     terms = params.intensity * m[..., None] * n
     return {name: terms[..., k, :] for k, name in enumerate(LOBES) if name in lobes}
 
@@ -391,6 +404,22 @@ class ResearchShader(ds.DualScatteringShader):
             return {}
         return {name: jnp.moveaxis(f, -1, 0) for name, f in scattering_components(params, geom, self.single).items()}
 
+    def direct_lobes(self, params: ResearchParams, geom: ShadingGeometry):
+        """Each lobe lit directly, each part of the fibre's width by its own shadow ray
+        (:func:`visibility_across`): under light from behind and beside, the light a fibre passes
+        on leaves from one side of it more than the other, and that side's shadow differs (on the
+        100k wig under ``back_left``, one visibility for the whole width made the direct light
+        1.35x Mitsuba's; base.WIDTH_PARTS)."""
+        if not self.single:
+            return {}
+        geom = broadcast_geometry(geom)
+        terms = scattering_components(params, geom, self.single, lit_across=True)
+        return {name: jnp.moveaxis(f, -1, 0) * geom.cos_theta_i for name, f in terms.items()}
+
+    def direct_single(self, params: ResearchParams, geom: ShadingGeometry):
+        lobes = self.direct_lobes(params, geom)
+        return sum(lobes.values()) if lobes else jnp.zeros((3,) + broadcast_geometry(geom).theta_i.shape)
+
     def multiple_radiance(self, params: ResearchParams, geom: ShadingGeometry, table=None):
         return self.multiple_scattering(params, geom, table) if self.multiple else None
 
@@ -407,7 +436,7 @@ class ResearchShader(ds.DualScatteringShader):
         energies, table = self.multiple_scattering_table(params) if table is None else table
         at = ds.lookup(table, geom.theta_i)
         window = ds.lookup_window(energies.window, geom.theta_i, jnp.abs(geom.phi))  # (P, 3, ...)
-        path = ds.path_to_light(geom.hair_count, at.a_f, at.beta_f2)
+        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2)
         A_b = ds.attenuation_behind(at, geom.hairs_behind)  # the volume behind each point
         f_back = ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, at.delta_b, at.sigma_b2 + path.variance)
         f_scatter = forward_scattering(params, window, geom.theta_i, geom.theta_r, path.variance)
