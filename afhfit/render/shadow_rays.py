@@ -31,9 +31,9 @@ the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's r
 from __future__ import annotations
 
 import ctypes
-import math
 import ctypes.util
 import functools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -263,8 +263,9 @@ def seen_across_width(groom: Groom, camera_origin: np.ndarray, position: np.ndar
     A fragment's weight is the share of its fibre the fibres in front leave uncovered
     (fragments.py), but which part of the width they cover matters: under a light beside the
     camera the fibres that cover a part also shadow it, so the parts the camera sees are lit
-    more than the width on average (on the 100k wig under ``front``, weighing every part alike
-    put the direct light at 0.91-0.96x Mitsuba's, the parts seen 1.01-1.06x).
+    more than the width on average (under ``front``, weighing every part alike put the direct
+    light at 0.96x Mitsuba's on the blond 100k wig and 0.91x on the brown, the parts seen 0.98x
+    and 0.97x).
     """
     cast = lambda origin, segment: seen_directly(groom, camera_origin, origin, segment)  # noqa: E731
     return across_width(cast, position, tangent, diameter, to_camera, own_segment)
@@ -306,12 +307,12 @@ def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own
     toward = np.broadcast_to(np.asarray(toward, np.float64), origin.shape)
     strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
     origin = origin.astype(np.float64)
-    lit = np.zeros(len(origin), bool)
+    clear = np.zeros(len(origin), bool)
     open_rays = np.arange(len(origin))
     for _ in range(MAX_STEPS):
         primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), toward[open_rays])
         blocked = primitive >= 0
-        lit[open_rays[~blocked]] = True
+        clear[open_rays[~blocked]] = True
         segment = triangle_segment[np.maximum(primitive, 0)]
         own = blocked & (np.abs(segment - own_segment[open_rays]) <= 1)
         own &= strand_of_point[segment] == strand_of_point[own_segment[open_rays]]
@@ -319,8 +320,8 @@ def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own
         if open_rays.size == 0:
             break
         origin[open_rays] += (distance + STEP_OVER)[:, None] * toward[open_rays]
-    lit[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
-    return lit
+    clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
+    return clear
 
 
 def across_width(cast, position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray,

@@ -35,8 +35,9 @@ jax.config.update("jax_default_matmul_precision", "highest")
 DEEP_VOLUME = 1e4  # fibres behind a point that make the volume beneath it semi-infinite to the light
 # The fibre's width as the camera sees it (offset h in [-1, 1]) in equal parts, each lit as its own
 # shadow ray finds it (render/shadow_rays.lit_across_width, research.visibility_across). On the
-# 100k wig, the direct light under back_left / top_back against Mitsuba's: one part 1.35x / 1.36x,
-# two 1.16x / 1.23x, four 1.07x / 1.14x, eight 1.10x (back_left).
+# blond 100k wig, the direct light under back_left / top_back against Mitsuba's: one part 1.35x /
+# 1.36x, two 1.16x / 1.23x, four 1.07x / 1.14x, eight 1.10x (back_left); four, weighed by the
+# camera's rays too (render/prepare.seen_share), 0.91x / 1.04x.
 WIDTH_PARTS = 4
 
 
