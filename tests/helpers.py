@@ -2,7 +2,8 @@
 
 :func:`synthetic_prepared` fills an ``afhfit.render.PreparedScene`` with random but plausible
 values: a disc of hair pixels with two fragments each, a spread of fibre inclinations, azimuths,
-hair counts (in front and behind) and lit parts of the width per light. The renderer's own ``render_linear`` shades it.
+hair counts (in front and behind) and lit parts of the width per light. The renderer's own
+``render_linear`` shades it.
 """
 
 from __future__ import annotations

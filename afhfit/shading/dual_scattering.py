@@ -340,13 +340,14 @@ def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
     less its single-scattering term directFraction f_s_direct cos(theta_i) (base.directly_lit), so
     that the two parts can be computed, tested and switched off apart. The pseudo code weighs
     F_scatter by T_f - directFraction; with one shadow ray (directFraction 0 or 1, T_f = 1 when
-    it is 1) the two are equal, and where rays across the fibre's width disagree (directFraction
-    1/2, behind n >= 1 fibres) T_f (1 - directFraction) is the blocked half's: it stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop without vector
-    instructions: 4x slower, measured).
+    it is 1) the two are equal. Where the rays across the fibre's width disagree (0 <
+    directFraction < 1, behind n >= 1 fibres), T_f (1 - directFraction) is the blocked parts'
+    share, and it stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop
+    without vector instructions: 4x slower, measured).
 
     ``f_back`` is f_back_direct where the point is lit (n = 0) and f_back_scatter behind n >= 1
     fibres: one lobe of variance sigma_b^2 + sigma_f^2 (sigma_f^2 = n beta_f^2 vanishes at n = 0)
-    serves both (a point lit on half its width takes the blocked half's spread for both halves).
+    serves both (a point lit on part of its width takes the blocked parts' spread for all of it).
     One evaluation, not two: the lobe is most of the model's cost.
     """
     direct = path.direct_fraction
