@@ -9,7 +9,8 @@ def result(shader, seconds, errors):
     return {
         "shader": shader,
         "seconds": seconds,
-        "lights": [{"name": f"l{k}", "split": split, "relative_rmse_coarse": e, "relative_rmse": e}
+        "lights": [{"name": f"l{k}", "split": split, "relative_rmse_coarse": e, "relative_rmse": e,
+                    "appearance_rmse": e / 10 if k != 1 else None}  # None: a light with no hair pixel
                    for k, (split, e) in enumerate(zip(splits, errors))],
     }
 
@@ -32,5 +33,6 @@ def test_shaders_ordered_by_mean_heldout_rank():
     afc = summary[0]
     assert afc["heldout_rank"] == 1.5 and afc["train_rank"] == 1.5
     assert abs(afc["heldout_error"] - 0.45) < 1e-12 and afc["seconds"] == 20.0
+    assert abs(afc["heldout_appearance"] - 0.045) < 1e-12 and abs(afc["train_appearance"] - 0.03) < 1e-12
     table = format_study(RESULTS, summary)
-    assert "heldout rank" in table and table.index("afc") < table.index("research")
+    assert "heldout rank" in table and "heldout app." in table and table.index("afc") < table.index("research")

@@ -5,7 +5,8 @@ Dual Scattering) and production (Kajiya-Kay with tweaks), are each fitted to the
 lights and scored on every light. The paper ranked the artists' renders of all eight lights
 against the photographs (Fig. 16); here every light ranks the shaders by relative RMSE (1 is
 best), and the shaders are ordered by their mean heldout rank: how well a shader's controls,
-set on the train lights, hold under lighting they were not set for.
+set on the train lights, hold under lighting they were not set for. The summary gives the mean
+appearance error (report.appearance_rmse) beside: relative RMSE is ruled by the darkest lights.
 
 Writes DIR/<shader>/ (each fit's outputs, as ``afhfit fit``), DIR/study.json and DIR/study.png,
 and prints the table.
@@ -46,6 +47,8 @@ def study_summary(results: list[dict]) -> list[dict]:
         for split in SPLITS:
             lights = [light for light in result["lights"] if light["split"] == split]
             row[f"{split}_error"] = float(np.mean([light[METRIC] for light in lights])) if lights else None
+            appearance = [light["appearance_rmse"] for light in lights if light.get("appearance_rmse") is not None]
+            row[f"{split}_appearance"] = float(np.mean(appearance)) if appearance else None
             row[f"{split}_rank"] = (
                 float(np.mean([light_ranks[light["name"]][result["shader"]] for light in lights])) if lights else None
             )
@@ -72,9 +75,11 @@ def format_study(results: list[dict], summary: list[dict]) -> str:
             )
             lines.append(f"{name:<{width}}  {split:<8}{cells}")
     lines.append("")
-    lines.append(f"{'shader':<12} {'train err':>10} {'heldout err':>12} {'train rank':>11} {'heldout rank':>13} {'fit s':>8}")
+    lines.append(f"{'shader':<12} {'train err':>10} {'heldout err':>12} {'train app.':>11} {'heldout app.':>13} "
+                 f"{'train rank':>11} {'heldout rank':>13} {'fit s':>8}")
     for row in summary:
         cells = [_cell(row["train_error"], "10.4f"), _cell(row["heldout_error"], "12.4f"),
+                 _cell(row["train_appearance"], "11.4f"), _cell(row["heldout_appearance"], "13.4f"),
                  _cell(row["train_rank"], "11.2f"), _cell(row["heldout_rank"], "13.2f"), f"{row['seconds']:8.1f}"]
         lines.append(f"{row['shader']:<12} " + " ".join(cells))
     return "\n".join(lines)
@@ -97,7 +102,7 @@ def run_study(scene, out: Path, shaders=SHADERS, solver: str | None = None, prog
             "seconds": result.report["seconds"]["total"],
             "solver": result.report["solver"],
             "iterations": result.report["iterations"],
-            "lights": [{key: light[key] for key in ("name", "split", "relative_rmse", METRIC, "psnr", "ssim")}
+            "lights": [{key: light[key] for key in ("name", "split", "relative_rmse", METRIC, "appearance_rmse", "psnr", "ssim")}
                        for light in result.report["lights"]],
         })
     summary = study_summary(results)
