@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..groom.strands import strand_random
-from ..shading.base import WIDTH_PARTS, ShadingGeometry, geometry
+from ..shading.base import ShadingGeometry, geometry
 from .padding import padded_rows, size_class
 
 
@@ -62,14 +62,12 @@ def shading_geometry(tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.n
     ``tangent``, ``to_camera``: (F, 3) unit; ``to_lights``: (L, 3) unit, toward each light;
     ``hair_count``, ``hairs_behind``: (F, L), the fibres in front of each fragment and beyond it
     along each light; ``lit_across`` (F, L, WIDTH_PARTS): the share of the light reaching each
-    part of its width (default: clip(1 - hair_count) on the whole width). theta_i, phi and the
+    part of its width (default: shading.base.geometry's). theta_i, phi and the
     counts are (F, L); theta_r and strand_random (F, 1).
     """
     count = len(tangent)
     rows = size_class(count)
-    if lit_across is None:
-        lit_across = np.repeat(np.clip(1.0 - hair_count, 0.0, 1.0)[..., None], WIDTH_PARTS, axis=-1)
-    per_light = [padded_rows(a, rows) for a in (hair_count, hairs_behind, lit_across)]
+    per_light = [None if a is None else padded_rows(a, rows) for a in (hair_count, hairs_behind, lit_across)]
     padded = _shading_geometry(
         padded_rows(tangent, rows), padded_rows(to_camera, rows), jnp.asarray(np.reshape(to_lights, (-1, 3)), jnp.float32),
         padded_rows(strand_random(strand_id)[:, None], rows), *per_light,

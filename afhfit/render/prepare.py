@@ -112,10 +112,10 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         timings["fragments_s"] = time.perf_counter() - start
 
         start = time.perf_counter()
+        to_camera = direction_to_camera(scene.camera, frags.position)  # omega_r: the rays' origins and the angles
         if missing:
             g = loaded.groom()
 
-            to_camera = direction_to_camera(scene.camera, frags.position)
             segment = own_segments(g, frags.position, frags.strand_id) if segment is None else segment
 
             def counts_toward(j):
@@ -143,8 +143,7 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     to_lights = -np.stack([light.direction for light in lights])
     per_light = np.stack(counts, axis=-1) if counts else np.zeros((LIGHT_ROWS, len(frags.weight), 0))  # (rows, F, L)
     lit_across = np.moveaxis(per_light[2:], 0, -1) * seen_share(frags.seen_across)[:, None, :]  # (F, L, parts)
-    geometry = shading_geometry(frags.tangent, direction_to_camera(scene.camera, frags.position), to_lights,
-                                per_light[0], per_light[1], frags.strand_id, lit_across)
+    geometry = shading_geometry(frags.tangent, to_camera, to_lights, per_light[0], per_light[1], frags.strand_id, lit_across)
     timings["angles_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
 
