@@ -218,7 +218,14 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
 
     theta_h, theta_d = 0.5 * (theta_i + theta_r), 0.5 * (theta_r - theta_i)
     inv_cos2 = 1 / max(math.cos(theta_d) ** 2, COS2_THETA_D_FLOOR)
-    T_f, sigma_f2, direct = a_f**n, n * beta_f2, min(max(0.0, 1.0 - n), 1.0)
+    # a_f^k and k beta_f^2 averaged over Poisson counts k of mean n given k >= 1, summed term by
+    # term; a part lit through a gap gets the forward-scattered light of the rays around, P(k >= 1) of it
+    k = np.arange(1, 400)
+    lam = max(n, 1e-6)
+    poisson = np.exp(k * np.log(lam) - lam - special.gammaln(k + 1)) / -np.expm1(-lam)
+    T_blocked, sigma_f2 = np.sum(poisson[:, None] * a_f[None] ** k[:, None], axis=0), np.sum(poisson * k) * beta_f2
+    direct = min(max(0.0, 1.0 - n), 1.0)
+    T_f = T_blocked * ((1 - direct) + direct * -np.expm1(-n))
     gauss = lambda x, v: np.exp(-0.5 * x**2 / v) / np.sqrt(2 * np.pi * v)
 
     def deon(a, b, v):  # d'Eon et al. 2011's lobe, exp(-sin a sin b / v) I0(x) / (2 v sinh(1/v)) in logs
@@ -226,8 +233,8 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
         return np.exp(-np.sin(a) * np.sin(b) / v + x - 1 / v + np.log(special.i0e(x) / (v * -np.expm1(-2 / v))))
 
     # f_back returns A_b: a lobe of unit energy over theta_r around theta_h = delta_b, toward the light in phi (1 + cos phi)
-    # (f_back_direct at n = 0 and f_back_scatter behind n >= 1 fibres: one lobe, spread by n beta_f^2)
-    f_back = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * (sigma_b**2 + sigma_f2)) * (1 + math.cos(phi)) / (2 * math.pi)
+    # (f_back_direct on the lit share and f_back_scatter on the blocked one: one lobe, spread by sigma_f^2 there)
+    f_back = A_b * deon(theta_i - 2 * delta_b, theta_r, 4 * (sigma_b**2 + (1 - direct) * sigma_f2)) * (1 + math.cos(phi)) / (2 * math.pi)
     wrapped = lambda x: (x + math.pi) % (2 * math.pi) - math.pi
     f_scatter = 0.0
     for color, intensity, shift, width, n_az in lobes:
@@ -239,7 +246,7 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
     f_scatter = f_scatter * inv_cos2 / energy
     d_f = d_b = 1.0  # the density factors (dual_scattering.DENSITY_FRONT: measured)
     local = direct * d_b * f_back
-    scattered = T_f * (1.0 - direct) * d_f * (f_scatter + math.pi * d_b * f_back)
+    scattered = d_f * (T_f * f_scatter + math.pi * d_b * (1.0 - direct) * T_blocked * f_back)
     return (local + scattered) * math.cos(theta_i)
 
 
@@ -312,13 +319,18 @@ def test_unlinked_multiple_scattering_ignores_single_scattering_changes():
 
 
 def test_no_hairs_in_the_way_means_no_forward_scattering():
+    """Where the grid counts no fibre around a lit point, no forward-scattered light reaches it;
+    where it counts some, a part lit through a gap gets the light of the rays around
+    (P(n >= 1) of the blocked parts'), but no backscattering of it; one found blocked where the
+    grid counts next to nothing is behind one fibre."""
     shader = afc.AFCShader()
-    p = params()
-    g = geometry(0.3, -0.1, 2.0, 0.0)
-    table, _ = shader.multiple_scattering_table(p)
-    at = ds.lookup(table, g.theta_i)
-    path = ds.path_to_light(g.hair_count, g.lit, at.a_f, at.beta_f2)
-    np.testing.assert_array_equal(path.transmittance * (1.0 - path.direct_fraction), 0.0)  # (3, ...) * (...)
+    table, _ = shader.multiple_scattering_table(params())
+    at = ds.lookup(table, jnp.float32(0.3))
+    np.testing.assert_array_equal(ds.path_to_light(0.0, 1.0, at.a_f, at.beta_f2).scattered, 0.0)
+    blocked, lit = (ds.path_to_light(2.5, lit, at.a_f, at.beta_f2) for lit in (0.0, 1.0))
+    np.testing.assert_allclose(lit.scattered, -np.expm1(-2.5) * blocked.scattered, rtol=1e-5)
+    np.testing.assert_array_equal(lit.scattered_blocked, 0.0)
+    np.testing.assert_allclose(ds.path_to_light(1e-7, 0.0, at.a_f, at.beta_f2).scattered, at.a_f, rtol=1e-5)
 
 
 def test_absorption_free_limits_stay_finite():

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import integrate
+from scipy import integrate, special
 
 from afhfit.io.presets import default_preset
 from afhfit.shading import afc, research
@@ -180,3 +180,23 @@ def table_for(reversal):
     ones = jnp.ones((ds.TABLE_SIZE, 3))
     a_f, a_b, absorbed = 0.8 * ones, 0.2 * ones, 0.0 * ones
     return ds.DualScatteringTable(a_f, a_b, ones, ones, ones, ds.backscattering_volume(a_f, a_b, reversal * ones, absorbed))
+
+
+@pytest.mark.parametrize("a_f", [0.0, 0.3, 0.9, 1.0])
+def test_forward_scattered_light_averages_a_f_to_the_n_over_poisson_counts(a_f):
+    """T_f at a blocked point is E[a_f^n | n >= 1] for Poisson n about the grid's mean count:
+    a_f for a count near 0 (one fibre in the way), at least a_f^E[n | n >= 1] (convexity), 1 for a lossless
+    forward-scattering fibre, and finite in value and slope in float32 from no fibres to thousands."""
+    blocked = lambda lam, a: ds.path_to_light(lam, 0.0, a, 0.01).scattered  # noqa: E731
+    for lam in (0.0, 1e-3, 0.7, 4.0, 40.0, 5000.0):
+        value = float(blocked(jnp.float32(lam), jnp.float32(a_f)))
+        slope = float(jax.grad(lambda a: blocked(jnp.float32(lam), a))(jnp.float32(a_f)))
+        assert np.isfinite(value) and np.isfinite(slope)
+        k = np.arange(1, 20000)
+        with np.errstate(divide="ignore"):
+            poisson = np.exp(k * np.log(max(lam, 1e-6)) - max(lam, 1e-6) - special.gammaln(k + 1)) / -np.expm1(-max(lam, 1e-6))
+            expected = np.sum(poisson * np.float64(a_f) ** k)
+        np.testing.assert_allclose(value, expected, rtol=2e-4, atol=1e-30)
+        mean_blocked = max(lam, 1e-6) / -np.expm1(-max(lam, 1e-6))  # E[n | n >= 1]
+        assert value >= a_f**mean_blocked * (1 - 1e-4) or expected < 1e-30  # Jensen: a_f^n is convex in n
+    assert float(blocked(jnp.float32(5000.0), jnp.float32(1.0))) == pytest.approx(1.0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import hairs_in_the_way, lit_across_width, lit_directly, own_segments
+from afhfit.render.shadow_rays import lit_across_width, lit_directly, own_segments
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
 DIAMETER = 0.01
@@ -45,12 +45,6 @@ def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
     groom = strands(bent[None], DIAMETER)
     points, _, ids = points_on(groom, 50, np.random.default_rng(0))
     assert lit_directly(groom, LIGHT, points, own_segments(groom, points, ids)).all()
-
-
-def test_hair_counts_are_zero_exactly_where_the_whole_width_is_lit():
-    lit = np.array([[True, False, False, True, True], [True, False, False, True, False]])  # two parts of the width
-    n = hairs_in_the_way(lit, np.array([0.7, 0.2, 3.5, 0.0, 2.0]))
-    np.testing.assert_array_equal(n, [0.0, 1.0, 3.5, 0.0, 2.0])
 
 
 def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():

@@ -27,9 +27,9 @@ from ..io.atomic import atomic_output
 from ..shading.base import WIDTH_PARTS
 from .fragments import Fragments
 
-FORMAT_VERSION = 3  # 1: no metadata; 2: no parts of the width; bump on a change of layout
+FORMAT_VERSION = 4  # 1: no metadata; 2: no parts of the width; 3: blocked counts only; bump on a change of layout
 FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "alpha", "seen_across")
-LIGHT_ROWS = 2 + WIDTH_PARTS  # one light's rows: hair_count, hairs_behind, lit_across (ShadingGeometry's meaning)
+LIGHT_ROWS = 2 + WIDTH_PARTS  # one light's rows: the grid's counts in front and behind, the light reaching each part
 RESERVED = ("__format__", "__kind__", "__key__", "__checksum__")
 
 

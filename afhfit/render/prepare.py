@@ -39,7 +39,7 @@ from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
-from .shadow_rays import hairs_in_the_way, lit_across_width, own_segments, seen_across_width
+from .shadow_rays import lit_across_width, own_segments, seen_across_width
 from .shadows import build_grid, grid_layout, look_up_counts, segments_in_front, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -127,7 +127,7 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
                 in_front, behind = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
                 lit = lit_across_width(g, lights[j].direction, frags.position, frags.tangent, frags.diameter,
                                        to_camera, segment, segments_in_front(g, layout, frags.position))
-                return np.concatenate([np.stack([hairs_in_the_way(lit, in_front), behind]), lit])  # LIGHT_ROWS
+                return np.concatenate([np.stack([in_front, behind]), lit])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
                 for j, count in zip(missing, pool.map(counts_toward, missing)):
@@ -142,8 +142,9 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     start = time.perf_counter()
     to_lights = -np.stack([light.direction for light in lights])
     per_light = np.stack(counts, axis=-1) if counts else np.zeros((LIGHT_ROWS, len(frags.weight), 0))  # (rows, F, L)
-    lit_across = np.moveaxis(per_light[2:], 0, -1) * seen_share(frags.seen_across)[:, None, :]  # (F, L, parts)
-    geometry = shading_geometry(frags.tangent, to_camera, to_lights, per_light[0], per_light[1], frags.strand_id, lit_across)
+    in_front, behind, lit = per_light[0], per_light[1], per_light[2:]
+    lit_across = np.moveaxis(lit, 0, -1) * seen_share(frags.seen_across)[:, None, :]  # (F, L, parts)
+    geometry = shading_geometry(frags.tangent, to_camera, to_lights, in_front, behind, frags.strand_id, lit_across)
     timings["angles_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
 

@@ -332,12 +332,3 @@ def across_width(cast, position: np.ndarray, tangent: np.ndarray, diameter: np.n
     middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
     origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
     return cast(origin, np.tile(own_segment, WIDTH_PARTS)).reshape(WIDTH_PARTS, len(position))
-
-
-def hairs_in_the_way(lit: np.ndarray, grid_count: np.ndarray) -> np.ndarray:
-    """The hair count n of each fragment, as Dual Scattering reads it: 0 where every shadow ray
-    across its width (``lit``, (WIDTH_PARTS, F): lit_across_width) leaves the groom, and where one is
-    blocked at least one fibre, the light-space grid's count otherwise. The rays decide *whether*
-    a fibre is in the way; the grid, whose counts agree with ray-cast ones on average, says how
-    many (counting every crossing by ray would cost a cast per fibre crossed)."""
-    return np.where(lit.all(axis=0), 0.0, np.maximum(grid_count, 1.0)).astype(np.float32)

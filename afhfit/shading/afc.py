@@ -525,7 +525,7 @@ class AFCShader(ds.DualScatteringShader):
 
         back_adjust = channels(params.back_color * params.back_intensity, theta_h)
         back_centre = at.delta_b + params.back_shift
-        back_variance = at.sigma_b2 + params.back_width**2 + path.variance
+        back_variance = at.sigma_b2 + params.back_width**2 + path.back_variance
         A_b = ds.attenuation_behind(at, geom.hairs_behind)  # the volume behind each point
         f_back = back_adjust * ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, back_centre, back_variance)
         lobes = params.multiple_scattering_lobes

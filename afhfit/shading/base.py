@@ -52,7 +52,9 @@ class ShadingGeometry(eqx.Module):
     theta_i: Float[Array, "..."]
     theta_r: Float[Array, "..."]
     phi: Float[Array, "..."]
-    hair_count: Float[Array, "..."]  # fibres between the point and the light where they block it (0: none)
+    # the mean number of fibres a ray toward the light crosses from around the point, blocked or
+    # not (the light-space grid's count, render/shadows.py): the Poisson mean of the counts there
+    hair_count: Float[Array, "..."]
     # the light reaching each WIDTH_PARTS-th of the fibre's width, per unit of the width the camera
     # sees there (render/prepare.seen_share: a part the camera does not see weighs 0, and the
     # parts it sees make up for it): the shaders average over the parts, and its mean is directFraction

@@ -14,10 +14,9 @@ so a lossless fibre scatters a_f + a_b = 1 (the white furnace).
 Choices where published formulas disagree (see MODEL-NOTES.md):
 - tables are indexed by theta_i (Sadeghi and Tamstorf 2010);
 - the average widths are energy-weighted averages of the lobes' *variances* (moment matching);
-- T_f = a_f^n is the transmittance through n hairs (1 when n = 0), with the density factor d_f
-  applied once, in F_scatter, so that F_scatter vanishes for a directly lit point; F_scatter is
-  weighed by T_f (1 - directFraction), equal to the published T_f - directFraction for a shadow
-  ray's directFraction of 0 or 1 and never negative in between;
+- T_f = a_f^n, the light forward-scattered through n hairs, is averaged over the counts that
+  occur (Poisson about the grid's mean count), and the parts of the width lit through gaps
+  receive it too (path_to_light, why there); the density factor d_f is applied once, in F_scatter;
 - the backscattering spread is the A1/A3-weighted mean of the two spreads,
   sigma_b = (1 + d_b a_f^2) (a_b s1 + a_b^3 s3) / (a_b + a_b^3); the published denominator
   a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
@@ -288,20 +287,53 @@ def lookup_window(leaf, theta_i, abs_phi):
 class PathToLight(eqx.Module):
     """What the hairs between a point and the light do to the light (Zinke et al. 2008, 4.1)."""
 
-    direct_fraction: Float[Array, "..."]  # share of the light arriving unscattered
-    transmittance: Float[Array, "3 ..."]  # T_f = a_f^n
-    variance: Float[Array, "3 ..."]  # sigma_f^2 = n beta_f^2
+    direct_fraction: Float[Array, "..."]  # share of the light arriving unscattered (directFraction)
+    scattered: Float[Array, "3 ..."]  # T_f: share arriving forward-scattered (F_scatter's f_s_scatter)
+    scattered_blocked: Float[Array, "3 ..."]  # the part of it on the blocked share of the width (its f_back_scatter)
+    variance: Float[Array, "3 ..."]  # sigma_f^2 = n beta_f^2: the spread of the forward-scattered light
+    back_variance: Float[Array, "3 ..."]  # sigma_f^2 on the blocked share: f_back's added spread
 
 
 def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
-    """T_f, sigma_f^2 for n = hair_count fibres in the way, and directFraction = ``lit``, the
-    share of the fibre the light reaches unblocked (ShadingGeometry.lit)."""
-    n = hair_count
-    log_a_f = jnp.log(jnp.maximum(a_f, 1e-30))  # a_f = 0: T_f = 0 for n > 0, 1 for n = 0
+    """directFraction = ``lit`` (ShadingGeometry.lit, the share of the fibre the light reaches
+    unblocked, from shadow rays), and T_f = a_f^n and sigma_f^2 = n beta_f^2 averaged over the
+    counts n that occur about their mean lambda = ``hair_count``.
+
+    The grid deposits each fibre's projected area, so the fibres a ray toward the light crosses
+    are a Poisson process along it, of mean lambda around the point. A ray the shadow rays find
+    blocked crossed n >= 1 of them, and on average
+
+        T_blocked = E[a_f^n | n >= 1] = (exp(-lambda (1 - a_f)) - exp(-lambda)) / (1 - exp(-lambda))
+
+    of its light arrives, forward-scattered by every one (the Poisson generating function less
+    its n = 0 term), a_f as lambda -> 0 (one fibre in the way). Zinke et al. take a_f^n at the
+    mean: a_f^n is convex in n, so that is less wherever the counts vary, most deep in the hair,
+    where light from behind reaches the camera's side.
+
+    The forward-scattered light spreads around the light's direction, so a part of the width lit
+    through a gap receives what the rays around it bring, the average E[a_f^n; n >= 1] =
+    (1 - exp(-lambda)) T_blocked: T_f = T_blocked (1 - directFraction exp(-lambda)) for f_s_scatter.
+    Its backscattering is another matter: at a lit part, A_b already returns what enters the
+    volume around it, forward-scattered light included, so only the blocked share's
+    (1 - directFraction) T_blocked weighs f_back_scatter.
+
+    Measured against Mitsuba on the bundled wigs (research shader at the references' material,
+    benchmarks/bench_transport.py, rung 3), the multiple scattering came to 0.40-1.09x Mitsuba's
+    with a_f^n at the mean on the blocked share; 0.52-1.07x with the Poisson average there; and
+    0.73-1.58x giving the average to every part, f_back included (the front light's the 1.58x).
+    """
+    lam = jnp.maximum(hair_count, 1e-6)  # as lambda -> 0, n | n >= 1 is one fibre
+    a_f = jnp.clip(a_f, 0.0, 1.0)
+    blocked = 1.0 - lit
+    some = -jnp.expm1(-lam)  # P(n >= 1)
+    crossed = jnp.exp(-lam * (1.0 - a_f)) * -jnp.expm1(-lam * a_f) / some  # E[a_f^n | n >= 1]
+    variance = (lam / some) * beta_f2  # E[n | n >= 1] beta_f^2
     return PathToLight(
         direct_fraction=lit,
-        transmittance=jnp.exp(n * log_a_f),
-        variance=n * beta_f2,
+        scattered=crossed * (blocked + lit * -jnp.expm1(-hair_count)),  # none around: none through the gaps
+        scattered_blocked=blocked * crossed,
+        variance=variance,
+        back_variance=blocked * variance,
     )
 
 
@@ -334,25 +366,23 @@ def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
     """The multiple-scattering part of the model's combination (paper 5.2.3 pseudo code):
 
     F_direct = directFraction (f_s_direct + d_b f_back_direct)
-    F_scatter = T_f (1 - directFraction) d_f (f_s_scatter + pi d_b f_back_scatter)
+    F_scatter = d_f (T_f f_s_scatter + pi d_b T_blocked f_back_scatter)
     result = (F_direct + F_scatter) cos(theta_i)
 
     less its single-scattering term directFraction f_s_direct cos(theta_i) (base.directly_lit), so
-    that the two parts can be computed, tested and switched off apart. The pseudo code weighs
-    F_scatter by T_f - directFraction; with one shadow ray (directFraction 0 or 1, T_f = 1 when
-    it is 1) the two are equal. Where the rays across the fibre's width disagree (0 <
-    directFraction < 1, behind n >= 1 fibres), T_f (1 - directFraction) is the blocked parts'
-    share, and it stays >= 0 without a floor (with the floor, XLA:CPU compiled the fused loop
-    without vector instructions: 4x slower, measured).
+    that the two parts can be computed, tested and switched off apart. T_f and T_blocked are
+    PathToLight's ``scattered`` and ``scattered_blocked``: the forward-scattered light alone (the
+    pseudo code's T_f - directFraction takes the light arriving unscattered out of a T_f that
+    holds it), >= 0 without a floor (with a floor, XLA:CPU compiled the fused loop without
+    vector instructions: 4x slower, measured).
 
-    ``f_back`` is f_back_direct where the point is lit (n = 0) and f_back_scatter behind n >= 1
-    fibres: one lobe of variance sigma_b^2 + sigma_f^2 (sigma_f^2 = n beta_f^2 vanishes at n = 0)
-    serves both (a point lit on part of its width takes the blocked parts' spread for all of it).
-    One evaluation, not two: the lobe is most of the model's cost.
+    ``f_back`` is f_back_direct where the point is lit and f_back_scatter where it is blocked:
+    one lobe of variance sigma_b^2 + PathToLight.back_variance (sigma_f^2 on the blocked share,
+    none where all of the width is lit) serves both. One evaluation, not two: the lobe is most of
+    the model's cost.
     """
-    direct = path.direct_fraction
-    back_weight = DENSITY_BACK * (direct + path.transmittance * (1.0 - direct) * DENSITY_FRONT * math.pi)
-    scattered = path.transmittance * (1.0 - direct) * DENSITY_FRONT * f_scatter
+    back_weight = DENSITY_BACK * (path.direct_fraction + path.scattered_blocked * DENSITY_FRONT * math.pi)
+    scattered = path.scattered * DENSITY_FRONT * f_scatter
     return (back_weight * f_back + scattered) * cos_theta_i
 
 

@@ -438,7 +438,7 @@ class ResearchShader(ds.DualScatteringShader):
         window = ds.lookup_window(energies.window, geom.theta_i, jnp.abs(geom.phi))  # (P, 3, ...)
         path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2)
         A_b = ds.attenuation_behind(at, geom.hairs_behind)  # the volume behind each point
-        f_back = ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, at.delta_b, at.sigma_b2 + path.variance)
+        f_back = ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, at.delta_b, at.sigma_b2 + path.back_variance)
         f_scatter = forward_scattering(params, window, geom.theta_i, geom.theta_r, path.variance)
         return params.intensity * ds.combine_multiple(path, f_back, f_scatter, geom.cos_theta_i)
 
