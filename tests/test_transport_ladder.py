@@ -10,7 +10,7 @@ wide, as on the 256 x 256 sets), lit from the front, the side and behind:
 - rungs 2 and 3, a dense wig (8000 strands): the direct light with its shadows, and the whole image.
 
 Each bound says what was measured (2026-12-18, with every part of the fibre's width lit and seen
-by its own rays) and how much room it leaves; the mean over the hair of a Mitsuba image here is
+by its own rays, and T_f averaged over the counts that occur) and how much room it leaves; the mean over the hair of a Mitsuba image here is
 good to about 1%.
 """
 
@@ -92,7 +92,8 @@ def test_rung1_multiple_scattering_as_much_as_the_path_tracer_s(sparse, light):
     """The multiple scattering's share of the light is the path tracer's within 0.15 (measured
     0.42 / 0.64 / 0.41 against Mitsuba's 0.31 / 0.61 / 0.53 on 2026-12-16): a Dual Scattering that assumes a
     dense volume behind every point gave several times the direct light here. Measured 0.42 /
-    0.64 / 0.40 against 0.31 / 0.61 / 0.53 (2026-12-18)."""
+    0.64 / 0.40 against 0.31 / 0.61 / 0.53 (2026-12-18); 0.41 / 0.66 / 0.44 with T_f averaged
+    over the counts that occur."""
     row = sparse[light]
     assert abs(row["afhfit_multiple_share"] - row["mitsuba_multiple_share"]) < 0.15, row
     assert 0.8 < row["whole"] < 1.2, row
@@ -113,8 +114,12 @@ def test_rung2_direct_light_from_beside_and_behind(dense, light):
 
 @pytest.mark.parametrize("light", LIGHTS)
 def test_rung3_the_whole_image(dense, light):
-    """Measured 0.95 / 0.84 / 0.80, with Mitsuba's multiple scattering 45-61% of the light. Open:
-    the multiple scattering under light from beside and behind is 0.5-0.8x Mitsuba's (README)."""
+    """Measured 0.99 / 1.09 / 0.92, with Mitsuba's multiple scattering 45-62% of the light, and
+    afhfit's share of it within 0.013 of Mitsuba's for each light. With T_f = a_f^n at the mean
+    count on the blocked parts alone (before ds.path_to_light averaged it over the counts that
+    occur), 0.95 / 0.84 / 0.80: the multiple scattering under light from beside and behind fell
+    short."""
     row = dense[light]
     assert row["mitsuba_multiple_share"] > 0.3, "the dense wig must scatter a fair share of its light"
-    assert 0.72 < row["whole"] < 1.15, row
+    assert 0.86 < row["whole"] < 1.15, row
+    assert abs(row["afhfit_multiple_share"] - row["mitsuba_multiple_share"]) < 0.06, row
