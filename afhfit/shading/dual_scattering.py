@@ -290,7 +290,7 @@ class PathToLight(eqx.Module):
     direct_fraction: Float[Array, "..."]  # share of the light arriving unscattered (directFraction)
     scattered: Float[Array, "3 ..."]  # T_f: share arriving forward-scattered (F_scatter's f_s_scatter)
     scattered_blocked: Float[Array, "3 ..."]  # the part of it on the blocked share of the width (its f_back_scatter)
-    variance: Float[Array, "3 ..."]  # sigma_f^2 = n beta_f^2: the spread of the forward-scattered light
+    variance: Float[Array, "3 ..."]  # sigma_f^2 = E[n | n >= 1] beta_f^2: the spread of the forward-scattered light
     back_variance: Float[Array, "3 ..."]  # sigma_f^2 on the blocked share: f_back's added spread
 
 
@@ -319,8 +319,9 @@ def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
 
     Measured against Mitsuba on the bundled wigs (research shader at the references' material,
     benchmarks/bench_transport.py, rung 3), the multiple scattering came to 0.40-1.09x Mitsuba's
-    with a_f^n at the mean on the blocked share; 0.52-1.07x with the Poisson average there; and
-    0.73-1.58x giving the average to every part, f_back included (the front light's the 1.58x).
+    with a_f^n at the mean on the blocked share, 0.52-1.07x with the Poisson average there, and
+    0.84-1.26x as here. Giving the average to every part, f_back included, put the blond wig's
+    at 0.74-1.58x (1.58x: the light beside the camera).
     """
     lam = jnp.maximum(hair_count, 1e-6)  # as lambda -> 0, n | n >= 1 is one fibre
     a_f = jnp.clip(a_f, 0.0, 1.0)
