@@ -25,6 +25,7 @@ import numpy as np
 
 from afhfit.render.shade import shaded_sum
 from afhfit.shading import afc, geometry
+from afhfit.shading.base import broadcast_geometry
 
 LIGHTS = 8  # the renderer's pairs: pairs / LIGHTS fragments under LIGHTS lights
 PIXELS = 256 * 256
@@ -68,7 +69,7 @@ def main():
     pixel = jnp.asarray(np.sort(rng.integers(0, PIXELS, fragments)).astype(np.int32))
     weight = jnp.asarray(rng.uniform(0.0, 0.1, fragments).astype(np.float32))
     irradiance = jnp.ones((LIGHTS, 3), jnp.float32)
-    g_fl = jax.tree.map(lambda x: x.reshape(fragments, LIGHTS), random_geometry(fragments * LIGHTS))
+    g_fl = jax.tree.map(lambda x: x.reshape((fragments, LIGHTS) + x.shape[1:]), broadcast_geometry(random_geometry(fragments * LIGHTS)))
 
     def rendered(shader):
         return lambda p, g: shaded_sum(shader, p, pixel, weight, g, irradiance, PIXELS)
