@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -93,6 +94,7 @@ def main():
     for (path, model, mode), fn in cases.items():
         tables = "tables" in model
         fn_args = (params,) if tables else (params, g_fl if path == "renderer" else g)
+        print(f"{path}, {model}, {mode} ...", file=sys.stderr, flush=True)  # which case, should one crash
         t = seconds(fn, *fn_args, repeats=args.repeats)
         pairs = fragments * LIGHTS if path == "renderer" else args.pairs
         rows.append({"case": f"{path}, {model}, {mode}", "path": path, "model": model, "mode": mode,
