@@ -289,9 +289,18 @@ class PathToLight(eqx.Module):
 
     direct_fraction: Float[Array, "..."]  # share of the light arriving unscattered (directFraction)
     scattered: Float[Array, "3 ..."]  # T_f: share arriving forward-scattered (F_scatter's f_s_scatter)
-    scattered_blocked: Float[Array, "3 ..."]  # the part of it on the blocked share of the width (its f_back_scatter)
+    crossed: Float[Array, "3 ..."]  # E[a_f^n | n >= 1]: what a blocked ray brings
     variance: Float[Array, "3 ..."]  # sigma_f^2 = E[n | n >= 1] beta_f^2: the spread of the forward-scattered light
-    back_variance: Float[Array, "3 ..."]  # sigma_f^2 on the blocked share: f_back's added spread
+
+    @property
+    def scattered_blocked(self):
+        """The forward-scattered light on the blocked share of the width (f_back_scatter's weight)."""
+        return (1.0 - self.direct_fraction) * self.crossed
+
+    @property
+    def back_variance(self):
+        """sigma_f^2 on the blocked share: f_back's added spread."""
+        return (1.0 - self.direct_fraction) * self.variance
 
 
 def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
@@ -325,16 +334,13 @@ def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
     """
     lam = jnp.maximum(hair_count, 1e-6)  # as lambda -> 0, n | n >= 1 is one fibre
     a_f = jnp.clip(a_f, 0.0, 1.0)
-    blocked = 1.0 - lit
     some = -jnp.expm1(-lam)  # P(n >= 1)
-    crossed = jnp.exp(-lam * (1.0 - a_f)) * -jnp.expm1(-lam * a_f) / some  # E[a_f^n | n >= 1]
-    variance = (lam / some) * beta_f2  # E[n | n >= 1] beta_f^2
+    crossed = jnp.exp(-lam * (1.0 - a_f)) * -jnp.expm1(-lam * a_f) / some
     return PathToLight(
         direct_fraction=lit,
-        scattered=crossed * (blocked + lit * -jnp.expm1(-hair_count)),  # none around: none through the gaps
-        scattered_blocked=blocked * crossed,
-        variance=variance,
-        back_variance=blocked * variance,
+        scattered=crossed * ((1.0 - lit) + lit * -jnp.expm1(-hair_count)),  # none around: none through the gaps
+        crossed=crossed,
+        variance=(lam / some) * beta_f2,
     )
 
 
