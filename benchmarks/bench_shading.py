@@ -71,9 +71,13 @@ def main():
     weight = jnp.asarray(rng.uniform(0.0, 0.1, fragments).astype(np.float32))
     irradiance = jnp.ones((LIGHTS, 3), jnp.float32)
     g_fl = jax.tree.map(lambda x: x.reshape((fragments, LIGHTS) + x.shape[1:]), broadcast_geometry(random_geometry(fragments * LIGHTS)))
+    # arguments, as the renderer passes its prepared scene: closed over, XLA:CPU folds them into
+    # the program as constants, and its YNNPACK fusions (jax 0.10.2) then crash in the gradient of
+    # the single scattering (XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type= avoids it too)
+    scene = (pixel, weight, g_fl, irradiance)
 
     def rendered(shader):
-        return lambda p, g: shaded_sum(shader, p, pixel, weight, g, irradiance, PIXELS)
+        return lambda p, s: shaded_sum(shader, p, *s, PIXELS)
 
     def gradient(fn):
         return eqx.filter_jit(jax.grad(lambda p, g: jnp.sum(fn(p, g))))
@@ -93,7 +97,7 @@ def main():
     rows = []
     for (path, model, mode), fn in cases.items():
         tables = "tables" in model
-        fn_args = (params,) if tables else (params, g_fl if path == "renderer" else g)
+        fn_args = (params,) if tables else (params, scene if path == "renderer" else g)
         print(f"{path}, {model}, {mode} ...", file=sys.stderr, flush=True)  # which case, should one crash
         t = seconds(fn, *fn_args, repeats=args.repeats)
         pairs = fragments * LIGHTS if path == "renderer" else args.pairs
