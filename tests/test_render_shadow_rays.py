@@ -81,6 +81,57 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     np.testing.assert_array_equal(result[:, 0], lit)
 
 
+def overlapping_pair(height: float) -> tuple[Groom, np.ndarray]:
+    """Fibre 0 along x through the origin, fibre 1 parallel to it ``height`` radii above (+z):
+    for height < 2 the two cross into each other. Returns the groom and the top of fibre 0's
+    surface, (0, 0, r), which lies inside fibre 1 for 0 < height < 2."""
+    r = 0.5 * DIAMETER
+    x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
+    return strands(np.stack([x, x + [0.0, 0.0, height * r]]), DIAMETER), np.array([[0.0, 0.0, r]])
+
+
+@pytest.mark.parametrize("height, lit", [(1.5, True), (0.5, True), (2.5, False), (-1.5, True)])
+def test_a_fibre_the_ray_starts_inside_does_not_block_it(height, lit):
+    """Light from +z onto the top of fibre 0. A fibre containing that point (1.5 or 0.5 radii
+    above, its ribbon ahead of or behind the point) is not met from inside, as Mitsuba's round
+    fibres are not; one whose body lies wholly above the point (2.5) blocks the ray."""
+    groom, point = overlapping_pair(height)
+    result = lit_directly(groom, np.array([0.0, 0.0, -1.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
+    assert bool(result[0]) == lit
+
+
+@pytest.mark.parametrize("height, seen", [(1.5, False), (0.5, False), (2.5, False), (-1.5, True)])
+def test_the_camera_sees_no_surface_inside_another_fibre(height, seen):
+    """The camera far above (+z): the top of fibre 0 is hidden by a fibre containing it, whether
+    that fibre's ribbon lies between it and the camera (1.5) or behind it (0.5), as by one
+    wholly above (2.5); a fibre below (-1.5) hides nothing."""
+    from afhfit.render.shadow_rays import seen_directly
+
+    groom, point = overlapping_pair(height)
+    result = seen_directly(groom, np.array([0.0, 0.0, 10.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
+    assert bool(result[0]) == seen
+
+
+def test_a_fibre_around_the_ray_start_is_not_met_in_mitsuba_either():
+    """The premise of the two tests above, in Mitsuba's own intersector: a ray that starts inside
+    a round fibre and leaves it meets nothing; one that starts outside and passes through it
+    meets it."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    r = 0.5 * DIAMETER
+    x = np.linspace(-0.5, 0.5, 5)
+    points = np.concatenate([np.column_stack([x, 0 * x, 0 * x + 1.5 * r]), np.ones((5, 1)) * r], axis=1)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as directory:
+        path = f"{directory}/fibre.txt"
+        np.savetxt(path, points)
+        scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve", "filename": path}})
+    up = mi.Vector3f(0.0, 0.0, 1.0)
+    assert not scene.ray_test(mi.Ray3f(mi.Point3f(0.0, 0.0, r), up))  # from inside (0.5 r from the axis)
+    assert scene.ray_test(mi.Ray3f(mi.Point3f(0.0, 0.0, -r), up))  # from below: through it
+
+
 def test_agrees_with_mitsubas_intersector(tmp_path):
     """The same rays, cast by Mitsuba against its round ``linearcurve`` fibres (the path tracer's
     own shadow test; a ray starting inside a fibre does not meet its wall): the ribbons facing the

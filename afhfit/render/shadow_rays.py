@@ -290,24 +290,49 @@ def lit_directly(groom: Groom, direction: np.ndarray, origin: np.ndarray, own_se
 
 
 def seen_directly(groom: Groom, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
-    """Whether the ray from each point ``origin`` of a fibre to the camera at ``camera_origin``
-    leaves the groom without meeting another fibre (against ribbons facing the camera); (F,)
-    bool, ``own_segment`` as in :func:`lit_directly`."""
+    """Whether the camera at ``camera_origin`` sees each point ``origin`` of a fibre: the ray to
+    the camera leaves the groom without meeting another fibre (against ribbons facing the
+    camera), and the point lies inside no other fibre; (F,) bool, ``own_segment`` as in
+    :func:`lit_directly`.
+
+    Fibres of a groom cross into each other (in the 100k wig's clumps, 19% of the shadow rays
+    under the back light start inside another fibre), and the camera sees none of a fibre's
+    surface inside another: Mitsuba's camera rays stop at the other fibre's wall. A point inside
+    fibre B is found by the ray that meets B's ribbon, toward the camera or away from it, whichever
+    side of it the point lies.
+    """
     toward = np.asarray(camera_origin, np.float64)[None, :] - origin.astype(np.float64)
     toward /= np.linalg.norm(toward, axis=1, keepdims=True)
-    return unblocked(groom, fibre_ribbons(groom, None, viewpoint=camera_origin), origin, toward, own_segment)
+    ribbons = fibre_ribbons(groom, None, viewpoint=camera_origin)
+    scene = RibbonScene(ribbons[0], ribbons[1])
+    clear, inside = cast_past_own_fibres(groom, scene, ribbons[2], origin, toward, own_segment)
+    _, inside_behind = cast_past_own_fibres(groom, scene, ribbons[2], origin, -toward, own_segment)
+    return clear & ~inside & ~inside_behind
 
 
 def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
     """Whether each ray from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) meets no
-    triangle of ``ribbons`` (fibre_ribbons) but those of its own segment and the two beside it on
-    its strand, which it steps over."""
+    fibre's ribbon of ``ribbons`` (fibre_ribbons) but those it steps over
+    (:func:`cast_past_own_fibres`)."""
     vertices, triangles, triangle_segment = ribbons
-    scene = RibbonScene(vertices, triangles)
+    if len(triangles) == 0:  # no fibre can be in the way
+        return np.ones(len(origin), bool)
+    return cast_past_own_fibres(groom, RibbonScene(vertices, triangles), triangle_segment, origin, toward, own_segment)[0]
+
+
+def cast_past_own_fibres(groom: Groom, scene: RibbonScene, triangle_segment: np.ndarray, origin: np.ndarray,
+                         toward: np.ndarray, own_segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) through ``scene``
+    (its triangles on the segments ``triangle_segment``), stepping over the ribbons of the
+    fibres they start in: their own segment and the two beside it on the strand, and any fibre
+    whose round body contains the origin (Mitsuba's round fibres are not met from inside).
+    Returns (clear: the ray met nothing else, inside: it stepped over a fibre containing the
+    origin), (N,) bool each."""
     toward = np.broadcast_to(np.asarray(toward, np.float64), origin.shape)
     strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
-    origin = origin.astype(np.float64)
-    clear = np.zeros(len(origin), bool)
+    start = origin.astype(np.float64)
+    origin = start.copy()
+    clear, inside = np.zeros(len(origin), bool), np.zeros(len(origin), bool)
     open_rays = coherent_order(origin, toward)
     for _ in range(MAX_STEPS):
         primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), toward[open_rays])
@@ -316,12 +341,25 @@ def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own
         segment = triangle_segment[np.maximum(primitive, 0)]
         own = blocked & (np.abs(segment - own_segment[open_rays]) <= 1)
         own &= strand_of_point[segment] == strand_of_point[own_segment[open_rays]]
-        open_rays, distance = open_rays[own], distance[own].astype(np.float64)
+        within = blocked & ~own & inside_fibre(groom, start[open_rays], segment)
+        inside[open_rays[within]] = True
+        step = own | within
+        open_rays, distance = open_rays[step], distance[step].astype(np.float64)
         if open_rays.size == 0:
             break
         origin[open_rays] += (distance + STEP_OVER)[:, None] * toward[open_rays]
     clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
-    return clear
+    return clear, inside
+
+
+def inside_fibre(groom: Groom, point: np.ndarray, segment: np.ndarray) -> np.ndarray:
+    """Whether each point (N, 3) lies inside the round fibre of ``segment`` (N,), its first point's
+    index: closer to the segment's axis than its radius there."""
+    p0, p1 = groom.points[segment].astype(np.float64), groom.points[segment + 1].astype(np.float64)
+    axis = p1 - p0
+    t = np.clip(np.sum((point - p0) * axis, axis=1) / np.maximum(np.sum(axis * axis, axis=1), 1e-30), 0.0, 1.0)
+    radius = 0.5 * ((1 - t) * groom.diameters[segment] + t * groom.diameters[segment + 1])
+    return np.sum((p0 + t[:, None] * axis - point) ** 2, axis=1) < radius * radius
 
 
 def coherent_order(origin: np.ndarray, toward: np.ndarray) -> np.ndarray:
