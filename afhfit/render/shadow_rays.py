@@ -305,9 +305,10 @@ def seen_directly(groom: Groom, camera_origin: np.ndarray, origin: np.ndarray, o
     toward /= np.linalg.norm(toward, axis=1, keepdims=True)
     ribbons = fibre_ribbons(groom, None, viewpoint=camera_origin)
     scene = RibbonScene(ribbons[0], ribbons[1])
-    clear, inside = cast_past_own_fibres(groom, scene, ribbons[2], origin, toward, own_segment)
-    _, inside_behind = cast_past_own_fibres(groom, scene, ribbons[2], origin, -toward, own_segment)
-    return clear & ~inside & ~inside_behind
+    seen, _ = cast_past_own_fibres(groom, scene, ribbons[2], origin, toward, own_segment, step_inside=False)
+    ask = np.flatnonzero(seen)  # the others are hidden whatever lies behind them
+    seen[ask] = ~cast_past_own_fibres(groom, scene, ribbons[2], origin[ask], -toward[ask], own_segment[ask], step_inside=False)[1]
+    return seen
 
 
 def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
@@ -321,13 +322,16 @@ def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own
 
 
 def cast_past_own_fibres(groom: Groom, scene: RibbonScene, triangle_segment: np.ndarray, origin: np.ndarray,
-                         toward: np.ndarray, own_segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                         toward: np.ndarray, own_segment: np.ndarray, step_inside: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) through ``scene``
     (its triangles on the segments ``triangle_segment``), stepping over the ribbons of the
-    fibres they start in: their own segment and the two beside it on the strand, and any fibre
-    whose round body contains the origin (Mitsuba's round fibres are not met from inside).
-    Returns (clear: the ray met nothing else, inside: it stepped over a fibre containing the
-    origin), (N,) bool each."""
+    fibres they start in: their own segment and the two beside it on the strand, and, with
+    ``step_inside``, any fibre whose round body contains the origin (Mitsuba's round fibres are
+    not met from inside). Returns (clear: the ray met nothing else, inside: it met a fibre
+    containing the origin, and stepped over it with ``step_inside``, else stopped there), (N,)
+    bool each."""
+    if len(origin) == 0:
+        return np.zeros(0, bool), np.zeros(0, bool)
     toward = np.broadcast_to(np.asarray(toward, np.float64), origin.shape)
     strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
     start = origin.astype(np.float64)
@@ -343,7 +347,7 @@ def cast_past_own_fibres(groom: Groom, scene: RibbonScene, triangle_segment: np.
         own &= strand_of_point[segment] == strand_of_point[own_segment[open_rays]]
         within = blocked & ~own & inside_fibre(groom, start[open_rays], segment)
         inside[open_rays[within]] = True
-        step = own | within
+        step = own | within if step_inside else own
         open_rays, distance = open_rays[step], distance[step].astype(np.float64)
         if open_rays.size == 0:
             break
