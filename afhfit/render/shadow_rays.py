@@ -26,7 +26,13 @@ business (its attenuations A_p). A ray starts on the fibre's surface where the c
 fragment's own segment and the two beside it are stepped over. The rest of its strand shadows it
 as any fibre does: under a light from above and behind, along the hanging strands, stepping over
 the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's rays light 2.4%.
-"""
+
+Fibres of a groom cross into each other, and a round fibre is not met from inside either: a ray
+steps over every fibre whose body contains its start, and the camera sees no surface inside
+another fibre (:func:`cast_past_own_fibres`, :func:`seen_directly`). In the 100k wig's clumps 19%
+of the shadow rays under the back light met, inside their own fibre, another fibre crossing into
+it; stepping over those that contain the start brought the direct light of every light of both
+bundled wigs nearer Mitsuba's (blond back 0.915x -> 0.933x, brown front_left 0.939x -> 0.968x)."""
 
 from __future__ import annotations
 
@@ -295,11 +301,9 @@ def seen_directly(groom: Groom, camera_origin: np.ndarray, origin: np.ndarray, o
     camera), and the point lies inside no other fibre; (F,) bool, ``own_segment`` as in
     :func:`lit_directly`.
 
-    Fibres of a groom cross into each other (in the 100k wig's clumps, 19% of the shadow rays
-    under the back light start inside another fibre), and the camera sees none of a fibre's
-    surface inside another: Mitsuba's camera rays stop at the other fibre's wall. A point inside
-    fibre B is found by the ray that meets B's ribbon, toward the camera or away from it, whichever
-    side of it the point lies.
+    Mitsuba's camera rays stop at the wall of a fibre crossing into this one, so a point inside
+    fibre B is hidden. It is found by the ray that meets B's ribbon first: the one toward the
+    camera or the one away from it, whichever side of the ribbon the point lies.
     """
     toward = np.asarray(camera_origin, np.float64)[None, :] - origin.astype(np.float64)
     toward /= np.linalg.norm(toward, axis=1, keepdims=True)
@@ -347,7 +351,7 @@ def cast_past_own_fibres(groom: Groom, scene: RibbonScene, triangle_segment: np.
         own &= strand_of_point[segment] == strand_of_point[own_segment[open_rays]]
         within = blocked & ~own & inside_fibre(groom, start[open_rays], segment)
         inside[open_rays[within]] = True
-        step = own | within if step_inside else own
+        step = (own | within) if step_inside else own
         open_rays, distance = open_rays[step], distance[step].astype(np.float64)
         if open_rays.size == 0:
             break
