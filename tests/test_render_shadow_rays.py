@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import lit_across_width, lit_directly, own_segments
+from afhfit.render.shadow_rays import lit_across_width, lit_directly, own_segments, seen_directly
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
 DIAMETER = 0.01
@@ -105,31 +105,25 @@ def test_the_camera_sees_no_surface_inside_another_fibre(height, seen):
     """The camera far above (+z): the top of fibre 0 is hidden by a fibre containing it, whether
     that fibre's ribbon lies between it and the camera (1.5) or behind it (0.5), as by one
     wholly above (2.5); a fibre below (-1.5) hides nothing."""
-    from afhfit.render.shadow_rays import seen_directly
-
     groom, point = overlapping_pair(height)
     result = seen_directly(groom, np.array([0.0, 0.0, 10.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
     assert bool(result[0]) == seen
 
 
-def test_a_fibre_around_the_ray_start_is_not_met_in_mitsuba_either():
+def test_a_fibre_around_the_ray_start_is_not_met_in_mitsuba_either(tmp_path):
     """The premise of the two tests above, in Mitsuba's own intersector: a ray that starts inside
     a round fibre and leaves it meets nothing; one that starts outside and passes through it
     meets it."""
     mi = pytest.importorskip("mitsuba")
     mi.set_variant("scalar_rgb")
-    r = 0.5 * DIAMETER
-    x = np.linspace(-0.5, 0.5, 5)
-    points = np.concatenate([np.column_stack([x, 0 * x, 0 * x + 1.5 * r]), np.ones((5, 1)) * r], axis=1)
-    import tempfile
+    from afhfit.groom.mitsuba import write_mitsuba_curves
 
-    with tempfile.TemporaryDirectory() as directory:
-        path = f"{directory}/fibre.txt"
-        np.savetxt(path, points)
-        scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve", "filename": path}})
+    groom, point = overlapping_pair(1.5)
+    write_mitsuba_curves(Groom(groom.points[5:], groom.diameters[5:], np.array([0, 5])), tmp_path / "fibre.txt")  # fibre 1 alone
+    scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve", "filename": str(tmp_path / "fibre.txt")}})
     up = mi.Vector3f(0.0, 0.0, 1.0)
-    assert not scene.ray_test(mi.Ray3f(mi.Point3f(0.0, 0.0, r), up))  # from inside (0.5 r from the axis)
-    assert scene.ray_test(mi.Ray3f(mi.Point3f(0.0, 0.0, -r), up))  # from below: through it
+    assert not scene.ray_test(mi.Ray3f(mi.Point3f(*map(float, point[0])), up))  # from inside (0.5 r from its axis)
+    assert scene.ray_test(mi.Ray3f(mi.Point3f(*map(float, -point[0])), up))  # from below it: through it
 
 
 def test_agrees_with_mitsubas_intersector(tmp_path):
