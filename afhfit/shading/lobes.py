@@ -63,17 +63,20 @@ def fold_inclination(theta):
     return jnp.where(theta > math.pi / 2, math.pi - theta, jnp.where(theta < -math.pi / 2, -math.pi - theta, theta))
 
 
-# I0(x) e^-x and I1(x) e^-x by Abramowitz and Stegun 9.8.1-9.8.4 (relative error below 5e-7,
-# under float32's resolution of the lobes): short polynomials, where jax.scipy.special.i0e's
-# Chebyshev series (and i1e's in its derivative) made the backscattering lobe 4x the cost of the
-# rest of the model's gradient (benchmarks/bench_shading.py).
+# I0(x) e^-x by Abramowitz and Stegun 9.8.1-9.8.2 (relative error below 2e-7, under float32's
+# resolution of the lobes): short polynomials, where jax.scipy.special.i0e's Chebyshev series
+# (and i1e's in its derivative) made the backscattering lobe 4x the cost of the rest of the
+# model's gradient (benchmarks/bench_shading.py).
 _I0_SMALL = (1.0, 3.5156229, 3.0899424, 1.2067492, 0.2659732, 0.0360768, 0.0045813)  # in (x / 3.75)^2
-_I1_SMALL = (0.5, 0.87890594, 0.51498869, 0.15084934, 0.02658733, 0.00301532, 0.00032411)  # I1 / x
 _I0_LARGE = (0.39894228, 0.01328592, 0.00225319, -0.00157565, 0.00916281,
              -0.02057706, 0.02635537, -0.01647633, 0.00392377)  # in 3.75 / x, times x^-1/2
-_I1_LARGE = (0.39894228, -0.03988024, -0.00362018, 0.00163801, -0.01031555,
-             0.02282967, -0.02895312, 0.01787654, -0.00420059)
-_I1_MINUS_I0_LARGE = tuple(b - a for a, b in zip(_I0_LARGE, _I1_LARGE))  # exact 0 constant term
+
+
+def _derivative(coefficients):
+    return tuple(k * c for k, c in enumerate(coefficients))[1:]
+
+
+_I0_SMALL_SLOPE, _I0_LARGE_SLOPE = _derivative(_I0_SMALL), _derivative(_I0_LARGE)
 
 
 def _horner(coefficients, t):
@@ -84,8 +87,11 @@ def _horner(coefficients, t):
 
 
 def _bessel_parts(x):
-    """(I0 e^-x, d/dx log(I0 e^-x) = I1/I0 - 1) for x >= 0; the slope from the polynomials'
-    difference, so it keeps its precision (-1/2x) for large x, where I1/I0 -> 1."""
+    """(I0 e^-x, d/dx log(I0 e^-x)) for x >= 0, the slope the derivative of the polynomials
+    themselves (A&S's own I1 polynomial differs from it by up to 3e-4 of the slope: a gradient
+    that is not the value's), written so that it keeps its precision (-1/2x) for large x:
+    -(t p'(t) / p(t) + 1/2) / x with t = 3.75 / x, and 2 x p'(s) / (3.75^2 p(s)) - 1 with
+    s = (x / 3.75)^2 below 3.75."""
     is_small = x < 3.75
     small = jnp.where(is_small, x, 3.75)  # where, not min/max: those split the gradient at the seam
     large = jnp.where(is_small, 3.75, x)
@@ -93,8 +99,8 @@ def _bessel_parts(x):
     i0_small = _horner(_I0_SMALL, t2)
     p0_large = _horner(_I0_LARGE, t)
     value = jnp.where(is_small, i0_small * jnp.exp(-small), p0_large * jax.lax.rsqrt(large))
-    slope = jnp.where(is_small, (small * _horner(_I1_SMALL, t2) - i0_small) / i0_small,
-                      t * _horner(_I1_MINUS_I0_LARGE[1:], t) / p0_large)
+    slope = jnp.where(is_small, (2.0 / 3.75**2) * small * _horner(_I0_SMALL_SLOPE, t2) / i0_small - 1.0,
+                      -(t * _horner(_I0_LARGE_SLOPE, t) / p0_large + 0.5) / large)
     return value, slope
 
 
@@ -122,7 +128,7 @@ def _deon_parts(theta_i, theta_r, v):
 
 
 def _deon_longitudinal_jvp(primals, tangents):
-    """dM = M [(I1/I0 - 1) da + de - dlog Z], Z = v (1 - e^{-2/v}), with
+    """dM = M [(d log(I0 e^-a) / da) da + de - dlog Z], Z = v (1 - e^{-2/v}), with
     da = -(sin_i cos_r dtheta_i + cos_i sin_r dtheta_r) / v - a dv / v (0 where a is clamped),
     de = -sin(theta_i + theta_r) (dtheta_i + dtheta_r) / v - e dv / v,
     dlog Z = (1/v - (2/v^2) / (e^{2/v} - 1)) dv."""
