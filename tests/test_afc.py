@@ -246,7 +246,7 @@ def independent_dual_scattering(p, theta_i, theta_r, phi, n):
     f_scatter = f_scatter * inv_cos2 / energy
     d_f = d_b = 1.0  # the density factors (dual_scattering.DENSITY_FRONT: measured)
     local = direct * d_b * f_back
-    scattered = d_f * (T_f * f_scatter + math.pi * d_b * (1.0 - direct) * T_blocked * f_back)
+    scattered = d_f * (T_f * f_scatter + d_b * (1.0 - direct) * T_blocked * f_back)
     return (local + scattered) * math.cos(theta_i)
 
 

@@ -20,6 +20,8 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
 - the backscattering spread is the A1/A3-weighted mean of the two spreads,
   sigma_b = (1 + d_b a_f^2) (a_b s1 + a_b^3 s3) / (a_b + a_b^3); the published denominator
   a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
+- the forward-scattered light arriving at a blocked point is sent back as direct light is,
+  d_b T_blocked f_back, without the pseudo code's factor pi (combine_multiple, why there);
 - (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
   the shader (no cancellation as absorption goes to zero) and floored at DENOMINATOR_FLOOR;
 - the backscattering attenuation A_b is not Zinke et al.'s A_1 + A_3 but the light the volume of
@@ -370,10 +372,11 @@ def backscattering(theta_i, theta_r, cos_half_phi, A_b, delta_b, variance):
 
 
 def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
-    """The multiple-scattering part of the model's combination (paper 5.2.3 pseudo code):
+    """The multiple-scattering part of the model's combination (paper 5.2.3 pseudo code, with
+    the backscattering of the forward-scattered light weighed as that of the direct light):
 
     F_direct = directFraction (f_s_direct + d_b f_back_direct)
-    F_scatter = d_f (T_f f_s_scatter + pi d_b T_blocked f_back_scatter)
+    F_scatter = d_f (T_f f_s_scatter + d_b T_blocked f_back_scatter)
     result = (F_direct + F_scatter) cos(theta_i)
 
     less its single-scattering term directFraction f_s_direct cos(theta_i) (base.directly_lit), so
@@ -383,12 +386,22 @@ def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
     holds it), >= 0 without a floor (with a floor, XLA:CPU compiled the fused loop without
     vector instructions: 4x slower, measured).
 
+    The pseudo code weighs f_back_scatter by pi d_b. Here f_back returns A_b of the light arriving
+    (:func:`backscattering`) and f_s_scatter averages N over the incoming azimuths within pi/2 of
+    the light's ((1/pi) int, forward_scattering), so light that arrives forward-scattered, T_blocked
+    of it, is sent back as light arriving directly is: T_blocked f_back; the pi counts the width of
+    the incoming spread a second time. Measured against Mitsuba (research shader at the
+    references' material, benchmarks/bench_transport.py), with pi the multiple scattering of the
+    blond wig came to 1.17-1.24x Mitsuba's under the lights from the camera's side and that of
+    the sparse wig to 1.48-1.67x; a least-squares fit of the three terms' scales to Mitsuba's 4x4
+    blocks gave this one 0.0-0.2 where it was large.
+
     ``f_back`` is f_back_direct where the point is lit and f_back_scatter where it is blocked:
     one lobe of variance sigma_b^2 + PathToLight.back_variance (sigma_f^2 on the blocked share,
     none where all of the width is lit) serves both. One evaluation, not two: the lobe is most of
     the model's cost.
     """
-    back_weight = DENSITY_BACK * (path.direct_fraction + path.scattered_blocked * DENSITY_FRONT * math.pi)
+    back_weight = DENSITY_BACK * (path.direct_fraction + path.scattered_blocked * DENSITY_FRONT)
     scattered = path.scattered * DENSITY_FRONT * f_scatter
     return (back_weight * f_back + scattered) * cos_theta_i
 
