@@ -93,7 +93,7 @@ class Trace:
     """What one solver did: per iteration (solver seconds, loss, stage) and heldout error at intervals."""
 
     solver: str
-    iterations: list[dict] = field(default_factory=list)  # {"iteration", "time", "loss", "stage"}
+    iterations: list[dict] = field(default_factory=list)  # {"iteration", "time", "loss", "stage", "step"}
     heldout: list[dict] = field(default_factory=list)  # {"time", "error", "appearance", "stage"}
     compile_seconds: float = 0.0
     interrupted: bool = False
@@ -181,11 +181,12 @@ def stalled(trace: Trace, stage: int, rtol: float) -> bool:
 
     Optimistix's own test also asks the step in y to be small, which a fit to images that no
     control set matches exactly (noise, another groom) meets only after many steps that each
-    gain almost nothing. Rejected steps (a trust region or a line search trying again, the loss
-    unchanged) do not count.
+    gain almost nothing. A step is accepted where the solver's point moved: rejected ones (a
+    trust region or a line search trying again) do not count, and accepted ones that leave the
+    float32 loss unchanged do (telling them apart by the loss, a research fit of the blond set
+    went on for 16 iterations, 340 s, after its loss stopped changing in the seventh digit).
     """
-    losses = [point["loss"] for point in trace.iterations if point["stage"] == stage]
-    accepted = [loss for k, loss in enumerate(losses) if k == 0 or loss != losses[k - 1]]
+    accepted = [point["loss"] for point in trace.iterations if point["stage"] == stage and point["step"] > 0.0]
     if len(accepted) <= STALL_WINDOW:
         return False
     return accepted[-STALL_WINDOW - 1] - accepted[-1] < rtol * abs(accepted[-1])
@@ -225,7 +226,8 @@ def run_stage(
             previous = point
             if loss < best_loss:
                 best_y, best_loss = point, loss
-            trace.iterations.append({"iteration": len(trace.iterations) + 1, "time": clock.seconds, "loss": loss, "stage": stage})
+            trace.iterations.append({"iteration": len(trace.iterations) + 1, "time": clock.seconds, "loss": loss,
+                                     "stage": stage, "step": step})
             if progress is not None:
                 print(progress_line(compiled.name, stage, stages, iteration, loss, step, clock.seconds), file=progress, flush=True)
             if heldout is not None and heldout_every > 0 and clock.seconds - clock.last_heldout >= heldout_every:
