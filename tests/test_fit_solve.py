@@ -1,6 +1,13 @@
 """When a solver stage stops: the loss stalls over accepted steps, rejected ones do not count."""
 
-from afhfit.fit.solve import Trace, stalled
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from afhfit.fit.settings import FitSettings
+from afhfit.fit.solve import SolverClock, Trace, compile_solver, run_stage, stalled
 
 
 def trace_of(*points):
@@ -25,3 +32,22 @@ def test_rejected_steps_do_not_stall_a_stage():
     assert not stalled(trace_of(*(start + [(3690.0, 0.0)] * 10)), 0, 1e-3)
     progress = start + [(1803.0, 0.2), (1191.0, 0.1), (1039.0, 0.1), (1002.0, 0.05)]
     assert not stalled(trace_of(*progress), 0, 1e-3)
+
+
+def test_a_stage_starts_from_the_trust_region_it_is_given():
+    # r = y - 3 from y = 0, J = I: Levenberg-Marquardt's first step is 3 / (1 + lambda), lambda = 1 / step size
+    residuals = SimpleNamespace(value=lambda y, args: y - 3.0)
+    compiled = compile_solver("lm", FitSettings(), residuals, jnp.zeros(1), None)
+    assert compiled.trust_region
+
+    def first_step(trust_region):
+        trace = Trace("lm")
+        result = run_stage(compiled, np.zeros(1, np.float32), None, 2, 0, 1, trace, SolverClock(),
+                           progress=None, trust_region=trust_region)
+        return trace.iterations[-1]["step"], result.trust_region
+
+    default_step, size = first_step(None)
+    damped_step, _ = first_step(jnp.asarray(1e-3, jnp.float32))
+    assert default_step == pytest.approx(1.5, rel=1e-4)
+    assert damped_step == pytest.approx(3.0 / 1001.0, rel=1e-3)
+    assert np.shape(size) == () and float(size) > 0.0

@@ -130,6 +130,7 @@ class CompiledSolver:
     init: Callable  # (y, args) -> dynamic state
     step: Callable  # (y, dynamic state, args) -> (y, dynamic state, done, point, loss)
     compile_seconds: float
+    trust_region: bool  # whether the state's search_state.step_size is a trust region's (LM: 1 / lambda)
 
 
 def compile_solver(name: str, settings: FitSettings, residuals, y0, args, loss_scale: float = 1.0) -> CompiledSolver:
@@ -159,7 +160,8 @@ def compile_solver(name: str, settings: FitSettings, residuals, y0, args, loss_s
     dynamic = eqx.filter(state, eqx.is_array)
     init_compiled = jax.jit(init).lower(y0, args).compile()
     step_compiled = jax.jit(step).lower(y0, dynamic, args).compile()
-    return CompiledSolver(name, init_compiled, step_compiled, time.perf_counter() - started)
+    trust_region = isinstance(getattr(solver, "search", None), optx.ClassicalTrustRegion)
+    return CompiledSolver(name, init_compiled, step_compiled, time.perf_counter() - started, trust_region)
 
 
 # ---------------------------------------------------------------- the loop
@@ -171,9 +173,14 @@ class StageResult:
     loss: float
     steps: int
     interrupted: bool
+    trust_region: jax.Array | None = None  # a trust-region solver's step size at the end
 
 
 STALL_WINDOW = 5  # iterations over which a stage must still make progress
+# The coarser stages only bring the fit into the finest one's basin: they stall at this times
+# rtol (a stage's loss creeping down 0.2% an iteration, the coarsest of the blond fit at 128x128
+# ran all its max_steps)
+COARSE_STAGE_TOLERANCE = 10.0
 
 
 def stalled(trace: Trace, stage: int, rtol: float) -> bool:
@@ -205,15 +212,19 @@ def run_stage(
     heldout_every: float = 0.0,
     progress=sys.stderr,
     rtol: float = 0.0,
+    trust_region: jax.Array | None = None,
 ) -> StageResult:
     """Iterate one stage from y0 until the solver stops, the loss stalls (:func:`stalled`),
-    max_steps, a non-finite loss or Ctrl-C."""
+    max_steps, a non-finite loss or Ctrl-C. ``trust_region``: the step size a trust-region
+    solver starts with (default: the solver's own, 1)."""
     y = jnp.asarray(y0)
     best_y, best_loss, steps = np.asarray(y0), math.inf, 0
     previous = np.asarray(y0)
     interrupted = False
     try:
         dynamic = compiled.init(y, args)
+        if compiled.trust_region and trust_region is not None:
+            dynamic = eqx.tree_at(lambda state: state.search_state.step_size, dynamic, trust_region)
         for iteration in range(1, max_steps + 1):
             with clock.running():
                 y, dynamic, done, point, loss = compiled.step(y, dynamic, args)
@@ -241,7 +252,8 @@ def run_stage(
             print(f"{compiled.name:>6}  interrupted: keeping the best point so far (loss {best_loss:.6e})", file=progress, flush=True)
     if heldout is not None and not interrupted:
         record_heldout(trace, heldout, best_y, clock, stage)
-    return StageResult(best_y, best_loss, steps, interrupted)
+    return StageResult(best_y, best_loss, steps, interrupted,
+                       dynamic.search_state.step_size if compiled.trust_region else None)
 
 
 def record_heldout(trace: Trace, heldout: Callable, y: np.ndarray, clock: "SolverClock", stage: int):
@@ -296,7 +308,8 @@ def restart_points(y0: np.ndarray, restarts: int, seed: int) -> list[np.ndarray]
 
 def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -> Run:
     """Fit ``problem`` with solver ``name``: the coarsest stage from every start (restarts), the
-    best of them through the finer stages. Ctrl-C stops it with the best point so far."""
+    best of them through the finer stages, each from the point and the trust region the one
+    before ended with. Ctrl-C stops it with the best point so far."""
     compiled = compile_solver(name, settings, problem.residuals, jnp.asarray(problem.y0), problem.args(0),
                               loss_scale=problem.data.levels[-1].index.shape[0])
     trace = Trace(name, compile_seconds=compiled.compile_seconds)
@@ -305,10 +318,11 @@ def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -
     heldout = (lambda y: problem.split_errors(y, tracking)) if tracking is not None else None
     stages = len(problem.stages)
 
-    def stage(index: int, y_start):
+    def stage(index: int, y_start, trust_region=None):
         return run_stage(
             compiled, y_start, problem.args(index), settings.max_steps, index, stages, trace, clock,
-            heldout, settings.heldout_every, progress, settings.rtol,
+            heldout, settings.heldout_every, progress,
+            settings.rtol * (COARSE_STAGE_TOLERANCE if index < stages - 1 else 1.0), trust_region,
         )
 
     best, steps = None, 0
@@ -321,7 +335,9 @@ def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -
             break
     done = 1
     while done < stages and not best.interrupted:
-        best = stage(done, best.y)
+        # a finer stage goes on with the trust region the coarser one ended with: from the
+        # solver's own start, Levenberg-Marquardt rejected its first 3-4 steps in every stage
+        best = stage(done, best.y, best.trust_region)
         steps += best.steps
         done += 1
     return Run(name, best.y, best.loss, steps, done, trace)
