@@ -392,7 +392,7 @@ def combine_multiple(path: PathToLight, f_back, f_scatter, cos_theta_i):
     of it, is sent back as light arriving directly is: T_blocked f_back; the pi counts the width of
     the incoming spread a second time. Measured against Mitsuba (research shader at the
     references' material, benchmarks/bench_transport.py), with pi the multiple scattering of the
-    blond wig came to 1.17-1.24x Mitsuba's under the lights from the camera's side and that of
+    blond wig came to 1.16-1.24x Mitsuba's under the lights from the camera's side and that of
     the sparse wig to 1.48-1.67x; a least-squares fit of the three terms' scales to Mitsuba's 4x4
     blocks gave this one 0.0-0.2 where it was large.
 
