@@ -29,7 +29,7 @@ def test_rejected_steps_do_not_stall_a_stage():
     # a trust region shrinking at the start: the point does not move, the loss stays
     start = [(9278.0, 0.0)] * 6 + [(5043.0, 0.4), (3690.0, 0.3)]
     assert not stalled(trace_of(*start), 0, 1e-3)
-    assert not stalled(trace_of(*(start + [(3690.0, 0.0)] * 10)), 0, 1e-3)
+    assert not stalled(trace_of(*(start + [(3690.0, 0.0)] * 4)), 0, 1e-3)  # fewer than STALL_WINDOW in a row
     progress = start + [(1803.0, 0.2), (1191.0, 0.1), (1039.0, 0.1), (1002.0, 0.05)]
     assert not stalled(trace_of(*progress), 0, 1e-3)
 
@@ -51,3 +51,9 @@ def test_a_stage_starts_from_the_trust_region_it_is_given():
     assert default_step == pytest.approx(1.5, rel=1e-4)
     assert damped_step == pytest.approx(3.0 / 1001.0, rel=1e-3)
     assert np.shape(size) == () and float(size) > 0.0
+
+
+def test_rejections_in_a_row_after_progress_stall_a_stage():
+    converged = [(879.4, 0.0), (668.3, 0.3), (665.76, 0.07)] + [(665.76, 0.0)] * 4
+    assert not stalled(trace_of(*converged), 0, 1e-3)
+    assert stalled(trace_of(*(converged + [(665.76, 0.0)])), 0, 1e-3)

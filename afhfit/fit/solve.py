@@ -192,8 +192,14 @@ def stalled(trace: Trace, stage: int, rtol: float) -> bool:
     trust region or a line search trying again) do not count, and accepted ones that leave the
     float32 loss unchanged do (telling them apart by the loss, a research fit of the blond set
     went on for 16 iterations, 340 s, after its loss stopped changing in the seventh digit).
+    A stage that has made progress also stalls on STALL_WINDOW rejected steps in a row: its
+    solver is then at a minimum that no step it allows improves on (the research fit's last
+    stage rejected 20 in a row, 9 s each, up to max_steps).
     """
-    accepted = [point["loss"] for point in trace.iterations if point["stage"] == stage and point["step"] > 0.0]
+    points = [point for point in trace.iterations if point["stage"] == stage]
+    accepted = [point["loss"] for point in points if point["step"] > 0.0]
+    if accepted and len(points) > STALL_WINDOW and all(point["step"] == 0.0 for point in points[-STALL_WINDOW:]):
+        return True  # after progress, STALL_WINDOW rejections in a row (a trust region shrinks 4x at each)
     if len(accepted) <= STALL_WINDOW:
         return False
     return accepted[-STALL_WINDOW - 1] - accepted[-1] < rtol * abs(accepted[-1])
