@@ -194,7 +194,7 @@ def stalled(trace: Trace, stage: int, rtol: float) -> bool:
     went on for 16 iterations, 340 s, after its loss stopped changing in the seventh digit).
     A stage that has made progress also stalls on STALL_WINDOW rejected steps in a row: its
     solver is then at a minimum that no step it allows improves on (the research fit's last
-    stage rejected 20 in a row, 9 s each, up to max_steps).
+    stage rejected 13 in a row, 9 s each, before Optimistix ended it).
     """
     points = [point for point in trace.iterations if point["stage"] == stage]
     accepted = [point["loss"] for point in points if point["step"] > 0.0]
