@@ -226,7 +226,7 @@ def run_stage(
     y = jnp.asarray(y0)
     best_y, best_loss, steps = np.asarray(y0), math.inf, 0
     previous = np.asarray(y0)
-    interrupted = False
+    interrupted, dynamic = False, None
     try:
         dynamic = compiled.init(y, args)
         if compiled.trust_region and trust_region is not None:
@@ -259,7 +259,7 @@ def run_stage(
     if heldout is not None and not interrupted:
         record_heldout(trace, heldout, best_y, clock, stage)
     return StageResult(best_y, best_loss, steps, interrupted,
-                       dynamic.search_state.step_size if compiled.trust_region else None)
+                       dynamic.search_state.step_size if compiled.trust_region and dynamic is not None else None)
 
 
 def record_heldout(trace: Trace, heldout: Callable, y: np.ndarray, clock: "SolverClock", stage: int):
