@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import lit_across_width, lit_directly, own_segments, seen_directly
+from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, seen_directly
+from afhfit.render.shadows import segment_starts
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
 DIAMETER = 0.01
@@ -26,15 +27,15 @@ def crossing_pair(offset: float) -> tuple[Groom, np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("offset, lit", [(0.0, False), (0.8, False), (1.2, True), (-1.2, True), (3.0, True)])
 def test_a_fibre_in_front_blocks_the_light_within_its_radius(offset, lit):
     groom, point = crossing_pair(offset)
-    result = lit_directly(groom, LIGHT, point, own_segments(groom, point, np.zeros(1, np.int64)))
+    result = lit_directly(FibreScene(groom), LIGHT, point, own_segments(groom, point, np.zeros(1, np.int64)))
     assert bool(result[0]) == lit
 
 
 @pytest.mark.parametrize("degrees_from_light", [90.0, 30.0, 5.0, 1.0])
 def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
     """Even with the light nearly along the fibre, and at its bends. (Exactly along it, a ray
-    that a round fibre would keep inside itself runs through its edge-on ribbons further along
-    the strand and meets them: the one case the ribbons do not model.)"""
+    that a round fibre would keep inside itself runs through its edge-on bands further along
+    the strand and meets them: the one case the bands do not model.)"""
     w = LIGHT
     across = np.cross(w, [0.0, 1.0, 0.0])
     across /= np.linalg.norm(across)
@@ -44,7 +45,7 @@ def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
     bent = s * direction + 0.05 * s**2 * np.cross(direction, across)  # gently curved
     groom = strands(bent[None], DIAMETER)
     points, _, ids = points_on(groom, 50, np.random.default_rng(0))
-    assert lit_directly(groom, LIGHT, points, own_segments(groom, points, ids)).all()
+    assert lit_directly(FibreScene(groom), LIGHT, points, own_segments(groom, points, ids)).all()
 
 
 def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
@@ -58,7 +59,7 @@ def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, -r, 0.2]]), DIAMETER)
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
-    seen = seen_across_width(groom, np.array([0.0, 0.0, 10.0]), point, tangent, np.array([DIAMETER]),
+    seen = seen_across_width(FibreScene(groom), np.array([0.0, 0.0, 10.0]), point, tangent, np.array([DIAMETER]),
                              np.array([[0.0, 0.0, 1.0]]), own_segments(groom, point, np.zeros(1, np.int64)))
     np.testing.assert_array_equal(seen[:, 0], [True, True, False, False])
     np.testing.assert_array_equal(seen_share(seen), [[2.0, 2.0, 0.0, 0.0]])
@@ -75,7 +76,7 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, aside * r, 0.2]]), DIAMETER)
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
-    result = lit_across_width(groom, np.array([0.0, 0.0, -1.0]), point, tangent, np.array([DIAMETER]),
+    result = lit_across_width(FibreScene(groom), np.array([0.0, 0.0, -1.0]), point, tangent, np.array([DIAMETER]),
                               np.array([[0.0, 0.0, 1.0]]), own_segments(groom, point, np.zeros(1, np.int64)))
     assert result.shape == (4, 1)
     np.testing.assert_array_equal(result[:, 0], lit)
@@ -93,20 +94,20 @@ def overlapping_pair(height: float) -> tuple[Groom, np.ndarray]:
 @pytest.mark.parametrize("height, lit", [(1.5, True), (0.5, True), (2.5, False), (-1.5, True)])
 def test_a_fibre_the_ray_starts_inside_does_not_block_it(height, lit):
     """Light from +z onto the top of fibre 0. A fibre containing that point (1.5 or 0.5 radii
-    above, its ribbon ahead of or behind the point) is not met from inside, as Mitsuba's round
+    above, its axis ahead of or behind the point) is not met from inside, as Mitsuba's round
     fibres are not; one whose body lies wholly above the point (2.5) blocks the ray."""
     groom, point = overlapping_pair(height)
-    result = lit_directly(groom, np.array([0.0, 0.0, -1.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
+    result = lit_directly(FibreScene(groom), np.array([0.0, 0.0, -1.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
     assert bool(result[0]) == lit
 
 
 @pytest.mark.parametrize("height, seen", [(1.5, False), (0.5, False), (2.5, False), (-1.5, True)])
 def test_the_camera_sees_no_surface_inside_another_fibre(height, seen):
     """The camera far above (+z): the top of fibre 0 is hidden by a fibre containing it, whether
-    that fibre's ribbon lies between it and the camera (1.5) or behind it (0.5), as by one
+    that fibre's axis lies between it and the camera (1.5) or behind it (0.5), as by one
     wholly above (2.5); a fibre below (-1.5) hides nothing."""
     groom, point = overlapping_pair(height)
-    result = seen_directly(groom, np.array([0.0, 0.0, 10.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
+    result = seen_directly(FibreScene(groom), np.array([0.0, 0.0, 10.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
     assert bool(result[0]) == seen
 
 
@@ -128,7 +129,7 @@ def test_a_fibre_around_the_ray_start_is_not_met_in_mitsuba_either(tmp_path):
 
 def test_agrees_with_mitsubas_intersector(tmp_path):
     """The same rays, cast by Mitsuba against its round ``linearcurve`` fibres (the path tracer's
-    own shadow test; a ray starting inside a fibre does not meet its wall): the ribbons facing the
+    own shadow test; a ray starting inside a fibre does not meet its wall): the bands facing the
     light must give the same answer wherever the ray does not graze a fibre's edge."""
     mi = pytest.importorskip("mitsuba")
     mi.set_variant("scalar_rgb")
@@ -137,8 +138,8 @@ def test_agrees_with_mitsubas_intersector(tmp_path):
     groom = wavy_groom(n_strands=400, diameter=0.02)
     rng = np.random.default_rng(1)
     points, _, ids = points_on(groom, 1500, rng)
-    ours = lit_directly(groom, LIGHT, points, own_segments(groom, points, ids))
-    # the polyline itself, as the ribbons are (reference.mitsuba.curve_file is a B-spline's control points)
+    ours = lit_directly(FibreScene(groom), LIGHT, points, own_segments(groom, points, ids))
+    # the polyline itself, as the bands are (reference.mitsuba.curve_file is a B-spline's control points)
     write_mitsuba_curves(groom, tmp_path / "fibres.txt")
     scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve", "filename": str(tmp_path / "fibres.txt")}})
     theirs = np.array([not scene.ray_test(mi.Ray3f(mi.Point3f(*map(float, p)), mi.Vector3f(*map(float, -LIGHT))))
@@ -147,28 +148,40 @@ def test_agrees_with_mitsubas_intersector(tmp_path):
     assert np.mean(ours == theirs) > 0.97, (ours.mean(), theirs.mean())
 
 
-def test_embree_through_ctypes_agrees_with_embreex():
-    """RibbonScene (Embree's C API on shared buffers, 16-ray packets) against embreex's own mesh
-    and single rays, on random triangles: the same first triangle and distance for every ray."""
-    import embreex.rtcore_scene as rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
-    from afhfit.render.shadow_rays import RibbonScene
-
+def test_first_hits_are_the_nearest_band_a_ray_crosses():
+    """FibreScene.first_hits (Embree's flat curves through ctypes, 16-ray packets) against a
+    direct computation: a ray meets a segment where it passes within the radius of its axis, seen
+    along the ray, at the depth of that axis point; the first hit is the nearest of those ahead.
+    Rays start anywhere, also within a radius or two of a fibre (Embree's own curves would step
+    over those: FibreScene starts each ray behind its origin)."""
     rng = np.random.default_rng(2)
-    corners = rng.uniform(-1, 1, (300, 1, 3)) + 0.2 * rng.normal(size=(300, 3, 3))
-    vertices = corners.reshape(-1, 3).astype(np.float32)
-    triangles = np.arange(len(vertices), dtype=np.int32).reshape(-1, 3)
-    origin = np.concatenate([rng.uniform(-1, 1, (1000, 2)), np.full((1000, 1), 3.0)], axis=1).astype(np.float32)
-    direction = np.array([0.1, -0.2, -1.0]) / np.linalg.norm([0.1, -0.2, -1.0])
-    primitive, distance = RibbonScene(vertices, triangles).first_hits(origin, direction)
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, vertices, triangles)
-    theirs = scene.run(origin, np.tile(direction.astype(np.float32), (len(origin), 1)), query="INTERSECT", output=1)
-    assert 0.2 < np.mean(primitive >= 0) < 0.9  # both outcomes are common
-    np.testing.assert_array_equal(primitive, np.where(theirs["geomID"] >= 0, theirs["primID"], -1))
-    hit = primitive >= 0
-    np.testing.assert_array_equal(distance[hit], theirs["tfar"][hit])
+    start = rng.uniform(-1, 1, (300, 1, 3))
+    groom = strands(start + np.linspace(0, 1, 3)[None, :, None] * rng.normal(0, 0.3, (300, 1, 3)), 0.02)
+    near = groom.points[rng.integers(0, groom.n_points, 500)] + rng.normal(0, 0.01, (500, 3))  # beside a fibre
+    origin = np.concatenate([rng.uniform(-1.2, 1.2, (1500, 3)), near])
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    segment, distance = FibreScene(groom).first_hits(origin, direction)
+
+    first = segment_starts(groom)
+    p0, p1 = groom.points[first].astype(np.float64), groom.points[first + 1].astype(np.float64)
+    across = lambda v: v - (v @ direction)[..., None] * direction  # noqa: E731  (the plane across the ray)
+    a, b = across(p0)[None] - across(origin)[:, None], across(p1 - p0)[None]  # (rays, segments, 3)
+    s = np.clip(-np.sum(a * b, -1) / np.maximum(np.sum(b * b, -1), 1e-30), 0, 1)
+    miss = np.linalg.norm(a + s[..., None] * b, axis=-1)
+    depth = (p0 + s[..., None] * (p1 - p0) - origin[:, None]) @ direction
+    radius = 0.5 * 0.02
+    hit = (miss < radius) & (depth > 0)
+    nearest = np.where(hit, depth, np.inf).min(axis=1)
+    # no ray grazing a band's edge or meeting two bands at nearly the same depth: those may go either way
+    clear_cut = ~np.any((np.abs(miss - radius) < 1e-4) & (depth > 0), axis=1)
+    second = np.sort(np.where(hit, depth, np.inf), axis=1)[:, 1]
+    clear_cut &= second - np.where(np.isfinite(nearest), nearest, 0.0) > 1e-3
+    assert clear_cut.mean() > 0.95 and 0.2 < np.isfinite(nearest).mean() < 0.9  # both outcomes common
+    expected = np.where(np.isfinite(nearest), first[np.argmin(np.where(hit, depth, np.inf), axis=1)], -1)
+    np.testing.assert_array_equal(segment[clear_cut], expected[clear_cut])
+    met = clear_cut & (segment >= 0)
+    np.testing.assert_allclose(distance[met], nearest[met], atol=2e-3)  # within the band's bend (a radius)
 
 
 def test_a_strand_shadows_its_own_far_part():
@@ -181,7 +194,7 @@ def test_a_strand_shadows_its_own_far_part():
     groom = strands(np.concatenate([near, far])[None], DIAMETER)
     point = 0.1 * across[None]
     segment = own_segments(groom, point, np.zeros(1, np.int64))
-    assert not lit_directly(groom, LIGHT, point, segment)[0]
+    assert not lit_directly(FibreScene(groom), LIGHT, point, segment)[0]
 
 
 def test_own_segments_are_the_nearest_of_the_strand():

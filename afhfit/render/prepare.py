@@ -39,8 +39,8 @@ from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
-from .shadow_rays import lit_across_width, own_segments, seen_across_width
-from .shadows import build_grid, grid_layout, look_up_counts, segments_in_front, shadow_grid
+from .shadow_rays import FibreScene, lit_across_width, own_segments, seen_across_width
+from .shadows import build_grid, grid_layout, look_up_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
 PROGRESS_SEGMENTS = 200_000  # grooms of at least this many points report each step on stderr
@@ -88,10 +88,11 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     counts = [cache.load_counts(k) if cache else None for k in light_keys]
     missing = [j for j, count in enumerate(counts) if count is None]
 
-    # numpy releases the GIL in its array loops, so work in threads shares the cores: the shadow
-    # grids, which need only the groom, are built while the visibility is computed
+    # numpy and Embree release the GIL, so work in threads shares the cores: the shadow grids,
+    # which need only the groom, are built while the visibility is computed
     cores = os.cpu_count() or 1
     pool, beside = ThreadPoolExecutor(cores), ThreadPoolExecutor(max(1, cores - 1))
+    fibres = None  # the groom's ray-tracing structure, built once for the camera's rays and the lights'
     try:
         start = time.perf_counter()
         frags = cache.load_fragments(key) if cache else None
@@ -100,12 +101,13 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
             g = loaded.groom()
             grids = {j: beside.submit(shadow_grid, g, lights[j].direction, settings.shadow_resolution) for j in missing}
             with progress(f"visibility of {g.n_strands} strands at {scene.camera.width}x{scene.camera.height}", is_big(g)):
+                fibres = FibreScene(g)
                 frags = rasterise(scene.camera, g, settings.antialias, settings.min_weight)
                 segment = own_segments(g, frags.position, frags.strand_id)
-                seen = seen_across_width(g, scene.camera.origin, frags.position, frags.tangent, frags.diameter,
+                seen = seen_across_width(fibres, scene.camera.origin, frags.position, frags.tangent, frags.diameter,
                                          direction_to_camera(scene.camera, frags.position), segment)
                 frags = dataclasses.replace(frags, seen_across=seen)
-            for grid in grids.values():  # not started yet: built below on every core, and culled
+            for grid in grids.values():  # not started yet: built below on every core
                 grid.cancel()
             if cache:
                 cache.save_fragments(key, frags)
@@ -115,18 +117,16 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         to_camera = direction_to_camera(scene.camera, frags.position)  # omega_r: the rays' origins and the angles
         if missing:
             g = loaded.groom()
-
+            fibres = FibreScene(g) if fibres is None else fibres
             segment = own_segments(g, frags.position, frags.strand_id) if segment is None else segment
 
             def counts_toward(j):
-                # one light-space layout serves the grid (of the whole groom: the counts behind
-                # need it) and the culling of the shadow rays' fibres
                 layout = grid_layout(g, lights[j].direction, settings.shadow_resolution)
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
                 grid = built if built is not None else build_grid(g, layout)
                 in_front, behind = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_across_width(g, lights[j].direction, frags.position, frags.tangent, frags.diameter,
-                                       to_camera, segment, segments_in_front(g, layout, frags.position))
+                lit = lit_across_width(fibres, lights[j].direction, frags.position, frags.tangent, frags.diameter,
+                                       to_camera, segment)
                 return np.concatenate([np.stack([in_front, behind]), lit])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):

@@ -8,21 +8,19 @@ few visible points read zero where a ray finds a gap. Measured on the 100k-stran
 0.05, where these rays find 62% of it lit.
 
 The rays are Embree's, from the library the ``embreex`` wheel ships, called through ctypes
-(:class:`RibbonScene`): embreex's own TriangleMesh copies the arrays into Embree one Python
-indexing at a time (0.5-1 us per vertex and per triangle, 3-8 s a light for the wig on the
-shared 2-core machine) and holds the GIL while building and casting; shared buffers cost
-nothing, and ctypes lets other lights' work run beside the build and the casts. Seen from a
-directional light a round fibre of diameter d is a band of width d across its projected axis,
-whatever its orientation, so each segment is laid out as the ribbon of that band: a quad through the fibre's
-axis, spanned by the axis and b = normalize(t x w), the direction across both the fibre and the
-light. Ribbons of one strand share their edges at the joints (b from the mean tangent there), so a
-strand has no gaps. A ray toward the light then meets a ribbon exactly where it would meet the
-round fibre, to within the fibre's radius along the ray.
+(:class:`FibreScene`; embreex's own classes take triangle meshes only, and copy the arrays into
+Embree one Python indexing at a time). Seen along a ray, a round fibre of diameter d is a band of
+width d across its projected axis, whatever its orientation: Embree's flat linear curves are that
+band, facing each ray, so one structure over the whole groom serves the camera's rays and every
+light's. (Triangle ribbons laid across one light's direction, built per light and culled to the
+fibres in front of the fragments, gave the same answer on all but 0.3% of the visible weight of
+the 100k wig, and cost 2-3 s a light to lay out and build; the curves' structure takes 1.5 s for
+all of them, and is cast against 1.4-3.5x faster, its boxes fitted to the fibres.)
 
 The fragment's own fibre is not in the way of its own light: Mitsuba's round curves report no hit
 from inside a fibre, and the light that crosses the own fibre is the fibre scattering function's
 business (its attenuations A_p). A ray starts on the fibre's surface where the camera sees it
-(seen_surface) and may cross its own ribbon or the neighbouring ones at a joint, so hits on the
+(seen_surface) and may cross its own band or the neighbouring ones at a joint, so hits on the
 fragment's own segment and the two beside it are stepped over. The rest of its strand shadows it
 as any fibre does: under a light from above and behind, along the hanging strands, stepping over
 the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's rays light 2.4%.
@@ -46,22 +44,22 @@ import numpy as np
 
 from ..groom.strands import Groom
 from ..shading.base import WIDTH_PARTS
-from .shadows import grid_layout, light_frame, segment_starts, segments_in_front
+from .shadows import light_frame, segment_starts
 
 STEP_OVER = 1e-6  # world units past a stepped-over hit
-CULL_RESOLUTION = 256  # light-space cells across the groom for leaving out segments behind every fragment
 MAX_STEPS = 16  # own-strand hits stepped over per ray (rays still on the own strand then count as lit)
+BACK_OFF = 4.0  # fibre diameters: each ray starts this far behind its origin (FibreScene.first_hits)
 
 # Embree 4's C API (rtcore_*.h): the enum values and the layout of a packet of 16 rays, RTCRayHit16:
 # ray fields org_x, org_y, org_z, tnear, dir_x, dir_y, dir_z, time, tfar, mask, id, flags, then hit
 # fields Ng_x, Ng_y, Ng_z, u, v, primID, geomID, instID (and instPrimID in builds with instance
 # arrays: room is left for it), 16 lanes each, 64-byte aligned.
-GEOMETRY_TRIANGLE, BUFFER_INDEX, BUFFER_VERTEX = 0, 0, 1
-FORMAT_UINT3, FORMAT_FLOAT3 = 0x5003, 0x9003
+GEOMETRY_FLAT_LINEAR_CURVE, BUFFER_INDEX, BUFFER_VERTEX = 17, 0, 1
+FORMAT_UINT, FORMAT_FLOAT4 = 0x5001, 0x9004
 SCENE_FLAG_ROBUST = 1 << 2  # as embreex sets it
 INVALID_ID = 0xFFFFFFFF
 LANES = 16
-TFAR, MASK, PRIM_ID, GEOM_ID, INST_ID = 8, 9, 17, 18, 19  # fields, in units of LANES 4-byte words
+TNEAR, TFAR, MASK, PRIM_ID, GEOM_ID, INST_ID = 3, 8, 9, 17, 18, 19  # fields, in units of LANES 4-byte words
 PACKET_WORDS = (12 + 9) * LANES
 
 
@@ -79,12 +77,10 @@ def embree_path() -> str:
 
 @functools.cache
 def embree() -> ctypes.CDLL:
-    """Embree's functions, each releasing the GIL while it runs (ctypes.CDLL), but rtcIntersect16,
-    which holds it (ctypes.PyDLL): a packet takes microseconds, and a thread that gave the GIL up
-    for each would wait for it, each time, behind the other threads' work (up to the 5 ms
-    switch interval)."""
-    name = embree_path()
-    lib = ctypes.CDLL(name)
+    """Embree's functions; each call releases the GIL while it runs (ctypes.CDLL), so threads
+    cast rays on every core (two lights' rays on two threads: 1.8x one thread's speed; holding
+    the GIL per packet, as ctypes.PyDLL does, 1.0x)."""
+    lib = ctypes.CDLL(embree_path())
     handle, uint, size = ctypes.c_void_p, ctypes.c_uint, ctypes.c_size_t
     for function, result, arguments in [
         ("rtcNewDevice", handle, [ctypes.c_char_p]), ("rtcGetDeviceError", ctypes.c_int, [handle]),
@@ -93,12 +89,10 @@ def embree() -> ctypes.CDLL:
         ("rtcSetSharedGeometryBuffer", None, [handle, ctypes.c_int, uint, ctypes.c_int, handle, size, size, size]),
         ("rtcCommitGeometry", None, [handle]), ("rtcAttachGeometry", uint, [handle, handle]),
         ("rtcReleaseGeometry", None, [handle]), ("rtcCommitScene", None, [handle]),
-        ("rtcReleaseScene", None, [handle]),
+        ("rtcReleaseScene", None, [handle]), ("rtcIntersect16", None, [handle, handle, handle, handle]),
     ]:
         f = getattr(lib, function)
         f.restype, f.argtypes = result, arguments
-    lib.rtcIntersect16 = ctypes.PyDLL(name).rtcIntersect16
-    lib.rtcIntersect16.restype, lib.rtcIntersect16.argtypes = None, [handle, handle, handle, handle]
     return lib
 
 
@@ -111,25 +105,32 @@ def embree_device() -> int:
     return device
 
 
-class RibbonScene:
-    """An Embree scene of one triangle mesh, its vertex and index arrays shared, not copied (they
-    are kept here for the scene's life)."""
+class FibreScene:
+    """The groom's fibres as an Embree scene of flat linear curves (one per segment, the radius
+    interpolated along it), on buffers shared with Embree, not copied (kept here for the scene's
+    life); ``groom`` is the groom it holds."""
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
+    def __init__(self, groom: Groom):
         lib, device = embree(), embree_device()
-        # Embree reads vertices 16 bytes at a time: rows of 4 floats, and a spare row at the end
-        self._vertices = np.zeros((len(vertices) + 1, 4), np.float32)
-        self._vertices[:-1, :3] = vertices
-        self._triangles = np.ascontiguousarray(triangles, np.uint32)
+        self.groom = groom
+        self.segment = segment_starts(groom)  # Embree's primitive k: the segment from point segment[k]
+        self.strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
+        self.back_off = BACK_OFF * float(groom.diameters.max(initial=0.0))
+        # rows (x, y, z, radius), and a spare row at the end: Embree reads 16 bytes past a vertex
+        self._vertices = np.zeros((groom.n_points + 1, 4), np.float32)
+        self._vertices[:-1, :3] = groom.points
+        self._vertices[:-1, 3] = 0.5 * groom.diameters
+        self._indices = self.segment.astype(np.uint32)
         self.scene = lib.rtcNewScene(device)
         lib.rtcSetSceneFlags(self.scene, SCENE_FLAG_ROBUST)
-        geometry = lib.rtcNewGeometry(device, GEOMETRY_TRIANGLE)
-        lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_VERTEX, 0, FORMAT_FLOAT3, self._vertices.ctypes.data, 0, 16, len(vertices))
-        lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_INDEX, 0, FORMAT_UINT3, self._triangles.ctypes.data, 0, 12, len(triangles))
-        lib.rtcCommitGeometry(geometry)
-        lib.rtcAttachGeometry(self.scene, geometry)
-        lib.rtcReleaseGeometry(geometry)
-        lib.rtcCommitScene(self.scene)  # the BVH build, on Embree's threads
+        if len(self._indices):
+            geometry = lib.rtcNewGeometry(device, GEOMETRY_FLAT_LINEAR_CURVE)
+            lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_VERTEX, 0, FORMAT_FLOAT4, self._vertices.ctypes.data, 0, 16, groom.n_points)
+            lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_INDEX, 0, FORMAT_UINT, self._indices.ctypes.data, 0, 4, len(self._indices))
+            lib.rtcCommitGeometry(geometry)
+            lib.rtcAttachGeometry(self.scene, geometry)
+            lib.rtcReleaseGeometry(geometry)
+        lib.rtcCommitScene(self.scene)  # the build, on Embree's threads
         if (error := lib.rtcGetDeviceError(device)) != 0:
             raise RuntimeError(f"Embree failed to build the fibres' scene (error {error})")
 
@@ -138,18 +139,26 @@ class RibbonScene:
             embree().rtcReleaseScene(self.scene)
 
     def first_hits(self, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The first triangle (its index, -1 if none) each ray origin + t direction, t in [0, inf),
-        meets, and its t; rays from (N, 3) ``origin`` along ``direction``, (3,) for all or (N, 3)."""
+        """The first segment (its first point's index, -1 if none) each ray origin + t direction,
+        t in [0, inf), meets, and its t; rays from (N, 3) ``origin`` along the unit ``direction``,
+        (3,) for all or (N, 3).
+
+        Embree's flat curves are not met within about two radii of a ray's origin (measured: no
+        hit from 2 radii, every hit from 3), which would step over fibres touching the start; so
+        each ray starts ``back_off`` behind its origin, with tnear = back_off (hits nearer than
+        that lie behind the origin: not reported)."""
         n = len(origin)
+        direction = np.broadcast_to(np.asarray(direction, np.float64), (n, 3))
         packets = max(1, -(-n // LANES))
         words = np.zeros(packets * PACKET_WORDS + LANES, np.float32)
         start = (-words.ctypes.data % 64) // 4
         rays = words[start:start + packets * PACKET_WORDS].reshape(packets, PACKET_WORDS // LANES, LANES)
         lanes = np.zeros((3, packets * LANES), np.float32)
-        lanes[:, :n] = origin.T
+        lanes[:, :n] = (origin - self.back_off * direction).T
         rays[:, 0:3] = lanes.reshape(3, packets, LANES).transpose(1, 0, 2)
-        lanes[:, :n] = np.broadcast_to(np.asarray(direction, np.float32), (n, 3)).T
+        lanes[:, :n] = direction.T
         rays[:, 4:7] = lanes.reshape(3, packets, LANES).transpose(1, 0, 2)
+        rays[:, TNEAR] = self.back_off
         rays[:, TFAR] = 1e37  # as embreex: no end
         ids = rays.view(np.uint32)
         ids[:, MASK] = INVALID_ID  # every mask bit: the ray meets every geometry
@@ -164,54 +173,9 @@ class RibbonScene:
             intersect(valid_at + 4 * LANES * p, scene, rays_at + 4 * PACKET_WORDS * p, None)
         primitive = ids[:, PRIM_ID].reshape(-1)[:n].astype(np.int64)
         missed = ids[:, GEOM_ID].reshape(-1)[:n] == INVALID_ID
-        return np.where(missed, -1, primitive), rays[:, TFAR].reshape(-1)[:n].copy()
-
-
-def fibre_ribbons(groom: Groom, direction: np.ndarray | None, first: np.ndarray | None = None,
-                  viewpoint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The segments starting at points ``first`` (default: all, as shadows.segment_starts) as
-    ribbons facing the light travelling along ``direction``, or, with ``viewpoint`` instead, facing
-    that point (the camera: each point's ribbon across the direction it is seen along).
-
-    Returns vertices (2Q, 3) float32 for the Q points those segments use (point k at
-    p_k + r_k b_k, then every p_k - r_k b_k), triangles (2G, 3) int32 (two per segment) and the
-    segment of each triangle (2G,) int64, named by its first point's index in the groom. b_k comes from the mean tangent at p_k over both of its
-    segments, whether they are among ``first`` or not, so a culled groom's ribbons are the whole
-    groom's.
-    """
-    is_start = np.zeros(groom.n_points + 1, bool)  # a spare False: the point after the last
-    is_start[segment_starts(groom)] = True
-    first = np.flatnonzero(is_start) if first is None else first
-    used = np.zeros(groom.n_points, bool)
-    used[first] = used[first + 1] = True
-    point = np.flatnonzero(used)
-    vertex = np.cumsum(used) - 1  # a used point's row among the used
-    # per coordinate, in float64: the sum of a point's segments, the one it starts and the one it
-    # ends (the mean direction), then b = t x w normalised
-    p = groom.points[point].T.astype(np.float64)
-    w = (np.asarray(direction, np.float64)[:, None] if viewpoint is None
-         else p - np.asarray(viewpoint, np.float64)[:, None])  # (3, 1) or (3, Q)
-    w = np.broadcast_to(w / np.linalg.norm(w, axis=0), p.shape)
-    after, before = is_start[point], is_start[point - 1]  # is_start[-1], the spare, is False
-    tangent = np.zeros_like(p)
-    tangent[:, after] = groom.points[point[after] + 1].T - p[:, after]
-    tangent[:, before] += p[:, before] - groom.points[point[before] - 1].T
-    across = np.stack([tangent[1] * w[2] - tangent[2] * w[1], tangent[2] * w[0] - tangent[0] * w[2],
-                       tangent[0] * w[1] - tangent[1] * w[0]])
-    length = np.sqrt(across[0] * across[0] + across[1] * across[1] + across[2] * across[2])
-    # a fibre along the light: any direction across the light will do, its band is a point anyway
-    along_light = length <= 1e-12
-    across = across / np.maximum(length, 1e-30)
-    if along_light.any():
-        w_along = w[:, along_light].T
-        helper = np.where(np.abs(w_along[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        fallback = np.cross(w_along, helper)
-        across[:, along_light] = (fallback / np.linalg.norm(fallback, axis=1, keepdims=True)).T
-    half_width = 0.5 * groom.diameters[point].astype(np.float64) * across
-    vertices = np.concatenate([p + half_width, p - half_width], axis=1).T.astype(np.float32)
-    a, b, q = vertex[first], vertex[first + 1], len(point)
-    triangles = np.concatenate([np.stack([a, b, q + a], 1), np.stack([b, q + b, q + a], 1)]).astype(np.int32)
-    return vertices, triangles, np.tile(first.astype(np.int64), 2)
+        segment = np.full(n, -1, np.int64)
+        segment[~missed] = self.segment[primitive[~missed]]
+        return segment, rays[:, TFAR].reshape(-1)[:n] - np.float32(self.back_off)
 
 
 def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> np.ndarray:
@@ -245,23 +209,22 @@ def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray
     return (position + 0.5 * diameter[:, None] * surface).astype(np.float32)
 
 
-def lit_across_width(groom: Groom, direction: np.ndarray, position: np.ndarray, tangent: np.ndarray,
-                     diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray,
-                     first: np.ndarray | None = None) -> np.ndarray:
+def lit_across_width(fibres: FibreScene, direction: np.ndarray, position: np.ndarray, tangent: np.ndarray,
+                     diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
     """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
     the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
-    (:func:`across_width`, :func:`lit_directly`, one ray-tracing structure for all).
+    (:func:`across_width`, :func:`lit_directly`).
 
     Why per part: the light a fibre passes on under a light from behind or beside leaves it
     mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
     from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
     has what one, two, four and eight parts measured).
     """
-    cast = lambda origin, segment: lit_directly(groom, direction, origin, segment, first)  # noqa: E731
+    cast = lambda origin, segment: lit_directly(fibres, direction, origin, segment)  # noqa: E731
     return across_width(cast, position, tangent, diameter, to_camera, own_segment)
 
 
-def seen_across_width(groom: Groom, camera_origin: np.ndarray, position: np.ndarray, tangent: np.ndarray,
+def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, position: np.ndarray, tangent: np.ndarray,
                       diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
     """Whether the camera sees each of the WIDTH_PARTS parts of each fibre's width: (WIDTH_PARTS,
     F) bool, by a ray from the middle of each part to the camera (:func:`seen_directly`).
@@ -273,88 +236,73 @@ def seen_across_width(groom: Groom, camera_origin: np.ndarray, position: np.ndar
     light at 0.96x Mitsuba's on the blond 100k wig and 0.91x on the brown, the parts seen 0.98x
     and 0.97x).
     """
-    cast = lambda origin, segment: seen_directly(groom, camera_origin, origin, segment)  # noqa: E731
+    cast = lambda origin, segment: seen_directly(fibres, camera_origin, origin, segment)  # noqa: E731
     return across_width(cast, position, tangent, diameter, to_camera, own_segment)
 
 
-def lit_directly(groom: Groom, direction: np.ndarray, origin: np.ndarray, own_segment: np.ndarray,
-                 first: np.ndarray | None = None) -> np.ndarray:
+def lit_directly(fibres: FibreScene, direction: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
     """Whether the ray from each point ``origin`` of a fibre (the one its camera ray meets:
     seen_surface) toward the light travelling along ``direction`` leaves the groom without
     meeting another fibre; (F,) bool. ``own_segment``: the segment each point lies on
-    (own_segments); it and its neighbours on the strand are stepped over (module docstring).
-
-    Only the segments that can be between a fragment and the light are laid out for the rays
-    (``first``, their first points: shadows.segments_in_front, computed here on a grid of
-    CULL_RESOLUTION if not given): the build of the ray-tracing structure grows with them, and
-    about 60% of the wig lies behind every fragment under a light from the camera's side.
-    """
-    if first is None:
-        first = segments_in_front(groom, grid_layout(groom, direction, CULL_RESOLUTION), origin)
+    (own_segments); it and its neighbours on the strand are stepped over (module docstring)."""
     w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
-    return unblocked(groom, fibre_ribbons(groom, w, first), origin, -w, own_segment)
+    return cast_past_own_fibres(fibres, origin, -w, own_segment)[0]
 
 
-def seen_directly(groom: Groom, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+def seen_directly(fibres: FibreScene, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
     """Whether the camera at ``camera_origin`` sees each point ``origin`` of a fibre: the ray to
-    the camera leaves the groom without meeting another fibre (against ribbons facing the
-    camera), and the point lies inside no other fibre; (F,) bool, ``own_segment`` as in
-    :func:`lit_directly`.
+    the camera leaves the groom without meeting another fibre, and the point lies inside no other
+    fibre; (F,) bool, ``own_segment`` as in :func:`lit_directly`.
 
     Mitsuba's camera rays stop at the wall of a fibre crossing into this one, so a point inside
-    fibre B is hidden. It is found by the ray that meets B's ribbon first: the one toward the
-    camera or the one away from it, whichever side of the ribbon the point lies.
+    fibre B is hidden. It is found by the ray that meets B first: the one toward the camera or
+    the one away from it, whichever side of B's band the point lies.
     """
     toward = np.asarray(camera_origin, np.float64)[None, :] - origin.astype(np.float64)
     toward /= np.linalg.norm(toward, axis=1, keepdims=True)
-    ribbons = fibre_ribbons(groom, None, viewpoint=camera_origin)
-    scene = RibbonScene(ribbons[0], ribbons[1])
-    seen, _ = cast_past_own_fibres(groom, scene, ribbons[2], origin, toward, own_segment, step_inside=False)
+    seen, _ = cast_past_own_fibres(fibres, origin, toward, own_segment, step_inside=False)
     ask = np.flatnonzero(seen)  # the others are hidden whatever lies behind them
-    seen[ask] = ~cast_past_own_fibres(groom, scene, ribbons[2], origin[ask], -toward[ask], own_segment[ask], step_inside=False)[1]
+    seen[ask] = ~cast_past_own_fibres(fibres, origin[ask], -toward[ask], own_segment[ask], step_inside=False)[1]
     return seen
 
 
-def unblocked(groom: Groom, ribbons, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
-    """Whether each ray from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) meets no
-    fibre's ribbon of ``ribbons`` (fibre_ribbons) but those it steps over
-    (:func:`cast_past_own_fibres`)."""
-    vertices, triangles, triangle_segment = ribbons
-    if len(triangles) == 0:  # no fibre can be in the way
-        return np.ones(len(origin), bool)
-    return cast_past_own_fibres(groom, RibbonScene(vertices, triangles), triangle_segment, origin, toward, own_segment)[0]
-
-
-def cast_past_own_fibres(groom: Groom, scene: RibbonScene, triangle_segment: np.ndarray, origin: np.ndarray,
-                         toward: np.ndarray, own_segment: np.ndarray, step_inside: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) through ``scene``
-    (its triangles on the segments ``triangle_segment``), stepping over the ribbons of the
-    fibres they start in: their own segment and the two beside it on the strand, and, with
-    ``step_inside``, any fibre whose round body contains the origin (Mitsuba's round fibres are
-    not met from inside). Returns (clear: the ray met nothing else, inside: it met a fibre
-    containing the origin, and stepped over it with ``step_inside``, else stopped there), (N,)
-    bool each."""
+def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray,
+                         step_inside: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) through ``fibres``,
+    stepping over the fibres they start in: their own segment and the two beside it on the
+    strand, any part of the own strand met before the ray can have left the own fibre (within
+    d / sin(angle to the fibre) of the start: a ray nearly along a fibre runs inside it for that
+    long), and, with ``step_inside``, any fibre whose round body contains the origin (Mitsuba's
+    round fibres are not met from inside). Returns (clear: the ray met nothing else, inside: it
+    met a fibre containing the origin, and stepped over it with ``step_inside``, else stopped
+    there), (N,) bool each."""
     if len(origin) == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
+    groom, strand_of_point = fibres.groom, fibres.strand_of_point
     toward = np.broadcast_to(np.asarray(toward, np.float64), origin.shape)
-    strand_of_point = np.repeat(np.arange(groom.n_strands), np.diff(groom.offsets))
     start = origin.astype(np.float64)
     origin = start.copy()
+    axis = groom.points[own_segment + 1].astype(np.float64) - groom.points[own_segment]
+    sine = np.linalg.norm(np.cross(axis, toward), axis=1) / np.maximum(np.linalg.norm(axis, axis=1), 1e-30)
+    inside_own = groom.diameters[own_segment] / np.maximum(sine, 1e-12)  # the longest run inside the own fibre
     clear, inside = np.zeros(len(origin), bool), np.zeros(len(origin), bool)
     open_rays = coherent_order(origin, toward)
+    travelled = np.zeros(len(origin))
     for _ in range(MAX_STEPS):
-        primitive, distance = scene.first_hits(origin[open_rays].astype(np.float32), toward[open_rays])
-        blocked = primitive >= 0
+        segment, distance = fibres.first_hits(origin[open_rays], toward[open_rays])
+        blocked = segment >= 0
         clear[open_rays[~blocked]] = True
-        segment = triangle_segment[np.maximum(primitive, 0)]
-        own = blocked & (np.abs(segment - own_segment[open_rays]) <= 1)
-        own &= strand_of_point[segment] == strand_of_point[own_segment[open_rays]]
+        segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
+        own_strand = blocked & (strand_of_point[segment] == strand_of_point[own_segment[open_rays]])
+        own = own_strand & ((np.abs(segment - own_segment[open_rays]) <= 1)
+                            | (travelled[open_rays] + distance <= inside_own[open_rays]))
         within = blocked & ~own & inside_fibre(groom, start[open_rays], segment)
         inside[open_rays[within]] = True
         step = (own | within) if step_inside else own
-        open_rays, distance = open_rays[step], distance[step].astype(np.float64)
+        open_rays, distance = open_rays[step], distance[step]
         if open_rays.size == 0:
             break
+        travelled[open_rays] += distance + STEP_OVER
         origin[open_rays] += (distance + STEP_OVER)[:, None] * toward[open_rays]
     clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
     return clear, inside

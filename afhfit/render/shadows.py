@@ -20,10 +20,6 @@ The fragment's own fibre must not count. Modelled as a straight line through the
 share of the lookup is computed as the grid holds it (d/h per cell of projected length crossed,
 in the bin of the crossing's middle, read with the same bilinear and in-bin weights) and
 subtracted; the count is clamped at zero.
-
-Only what a lookup reads is deposited where only the counts in front are wanted: segments
-lying, whole, deeper than every lookup point around their columns are left out (they cannot be
-between any of those points and the light); the counts behind need the whole groom.
 """
 
 from __future__ import annotations
@@ -35,12 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..groom.strands import Groom
-from .fragments import max_filter
 from .padding import padded_rows, size_class
 
 OWN_EXTENT = 4.0  # the own fibre is straight for this many cell sizes of length either side
 COLUMNS_PER_CHUNK = 2_000_000  # grid columns walked at once
-CULL_RADIUS = 4  # cells: dilation of the deepest-lookup map for the segment-level test
 
 
 def light_frame(direction: np.ndarray) -> np.ndarray:
@@ -106,22 +100,10 @@ def segment_starts(groom: Groom) -> np.ndarray:
     return np.flatnonzero(is_start)
 
 
-def segments_in_front(groom: Groom, layout: GridLayout, lookup_positions: np.ndarray) -> np.ndarray:
-    """The first points (as :func:`segment_starts`) of the segments that can lie between a point
-    of ``lookup_positions`` (F, 3) and the light: all but those deeper, whole, than every lookup
-    around their columns (:func:`beyond_lookups`). They are the only fibres a shadow ray from
-    those points can meet (a grid of only these counts nothing behind the points)."""
+def build_grid(groom: Groom, layout: GridLayout) -> ShadowGrid:
+    """Deposit the projected areas of every segment of the groom."""
     points = layout.grid_coordinates(groom.points)
     first = segment_starts(groom)
-    deepest = deepest_lookup_bins(layout.grid_coordinates(lookup_positions).T, layout.shape)
-    return first[~beyond_lookups(points[:, first], points[:, first + 1], deepest)]
-
-
-def build_grid(groom: Groom, layout: GridLayout, first: np.ndarray | None = None) -> ShadowGrid:
-    """Deposit the projected areas of the segments starting at points ``first`` (default: every
-    segment; :func:`segments_in_front` leaves out those no lookup can read)."""
-    points = layout.grid_coordinates(groom.points)
-    first = segment_starts(groom) if first is None else first
     g0, g1 = points[:, first], points[:, first + 1]
     d0, d1 = groom.diameters[first], groom.diameters[first + 1]
     ends = np.vstack([g0, g1 - g0, d0[None], (d1 - d0)[None]]).astype(np.float32)  # u, v, k, du, dv, dk, d, dd
@@ -136,34 +118,6 @@ def build_grid(groom: Groom, layout: GridLayout, first: np.ndarray | None = None
     in_front = np.zeros((n_z + 1, n_z + 1, n_z + 1), np.float32)  # n_u, n_v <= n_z + 1 (grid_layout)
     np.cumsum(density, axis=0, out=in_front[1:, :n_u, :n_v])
     return ShadowGrid(layout, in_front)
-
-
-def deepest_lookup_bins(g: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
-    """Per column, the deepest depth bin read by a lookup at grid coordinates ``g`` (F, 3)."""
-    deepest = np.full(shape[:2], -1, np.int64)
-    iu = np.clip(np.floor(g[:, 0]), 0, shape[0] - 1).astype(np.int64)
-    iv = np.clip(np.floor(g[:, 1]), 0, shape[1] - 1).astype(np.int64)
-    np.maximum.at(deepest, (iu, iv), np.clip(np.floor(g[:, 2]), 0, shape[2] - 1).astype(np.int64))
-    return max_filter(deepest, 1)  # the bilinear lookup reads the neighbouring columns too
-
-
-def beyond_lookups(g0: np.ndarray, g1: np.ndarray, deepest: np.ndarray) -> np.ndarray:
-    """Segments (ends as (3, G) grid-coordinate rows) lying, whole, in bins deeper than any lookup
-    reading their columns.
-
-    Points every 2 r cells along a segment are within r cells of each of its points, so the
-    deepest-needed map dilated by r, read at those points, bounds it along the whole segment.
-    """
-    dilated = max_filter(deepest, CULL_RADIUS)
-    du, dv = g1[0] - g0[0], g1[1] - g0[1]
-    n = (np.ceil(np.hypot(du, dv) / (2 * CULL_RADIUS)) + 1).astype(np.int64)
-    source = np.repeat(np.arange(len(n), dtype=np.int32), n)
-    first = np.cumsum(n) - n
-    tau = (np.arange(len(source), dtype=np.float32) - np.repeat(first, n)) / np.repeat(n - 1, n).astype(np.float32)
-    iu = np.floor(g0[0, source] + tau * du[source]).astype(np.int64)
-    iv = np.floor(g0[1, source] + tau * dv[source]).astype(np.int64)
-    needed = np.maximum.reduceat(dilated[iu, iv], first)
-    return np.floor(np.minimum(g0[2], g1[2])) > needed
 
 
 def deposit_lines(ends: np.ndarray, cell: float, shape, density: np.ndarray) -> None:
@@ -210,13 +164,9 @@ def deposit_lines(ends: np.ndarray, cell: float, shape, density: np.ndarray) -> 
         np.add.at(density, flat, count)  # float32 into float32: numpy's fast path
 
 
-def shadow_grid(groom: Groom, direction: np.ndarray, resolution: int, lookup_positions: np.ndarray | None = None) -> ShadowGrid:
-    """The grid of the light travelling along ``direction``. With ``lookup_positions`` (F, 3), only
-    what lookups there can read is deposited (the counts are the same; less work); without, it
-    can be built before the points are known."""
-    layout = grid_layout(groom, direction, resolution)
-    first = None if lookup_positions is None else segments_in_front(groom, layout, lookup_positions)
-    return build_grid(groom, layout, first)
+def shadow_grid(groom: Groom, direction: np.ndarray, resolution: int) -> ShadowGrid:
+    """The grid of the light travelling along ``direction``."""
+    return build_grid(groom, grid_layout(groom, direction, resolution))
 
 
 def hair_counts(groom: Groom, direction: np.ndarray, resolution: int, position: np.ndarray,
@@ -241,8 +191,7 @@ def look_up_counts(grid: ShadowGrid, g: np.ndarray, tangent: np.ndarray, diamete
     of projected length (sin(angle to the light) per unit s) crossed in a column, in the bin of the
     crossing's middle. So own_c = d / h * sin / h * (s_out - s_in) * w, with [s_in, s_out] the
     line's stretch inside column c and w = 1, f or 0 as the bin of its middle is before, equal to
-    or after k (own'_c: 1 - w). The counts behind are only whole where the grid holds every
-    segment (``build_grid`` without ``first``).
+    or after k (own'_c: 1 - w).
     """
     layout = grid.layout
     t_light = _rotate(tangent, layout.frame, np.zeros(3), np.ones(3)).T
