@@ -185,10 +185,7 @@ def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> n
     best, nearest = np.full(len(p), np.inf), start.copy()
     for k in range(int(np.max(end - start))):
         a = np.minimum(start + k, end - 1)
-        p0, p1 = groom.points[a].astype(np.float64), groom.points[a + 1].astype(np.float64)
-        axis = p1 - p0
-        t = np.clip(np.sum((p - p0) * axis, axis=1) / np.maximum(np.sum(axis * axis, axis=1), 1e-30), 0.0, 1.0)
-        distance = np.sum((p0 + t[:, None] * axis - p) ** 2, axis=1)
+        distance = np.sum((nearest_on_axis(groom, p, a)[0] - p) ** 2, axis=1)
         closer = (distance < best) & (start + k < end)
         best, nearest = np.where(closer, distance, best), np.where(closer, a, nearest)
     return nearest
@@ -308,14 +305,21 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     return clear, inside
 
 
-def inside_fibre(groom: Groom, point: np.ndarray, segment: np.ndarray) -> np.ndarray:
-    """Whether each point (N, 3) lies inside the round fibre of ``segment`` (N,), its first point's
-    index: closer to the segment's axis than its radius there."""
+def nearest_on_axis(groom: Groom, point: np.ndarray, segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The point of the axis of each ``segment`` (N,) (its first point's index) nearest each
+    ``point`` (N, 3), float64, and its place along the segment, in [0, 1]."""
     p0, p1 = groom.points[segment].astype(np.float64), groom.points[segment + 1].astype(np.float64)
     axis = p1 - p0
     t = np.clip(np.sum((point - p0) * axis, axis=1) / np.maximum(np.sum(axis * axis, axis=1), 1e-30), 0.0, 1.0)
+    return p0 + t[:, None] * axis, t
+
+
+def inside_fibre(groom: Groom, point: np.ndarray, segment: np.ndarray) -> np.ndarray:
+    """Whether each point (N, 3) lies inside the round fibre of ``segment`` (N,), its first point's
+    index: closer to the segment's axis than its radius there."""
+    nearest, t = nearest_on_axis(groom, point, segment)
     radius = 0.5 * ((1 - t) * groom.diameters[segment] + t * groom.diameters[segment + 1])
-    return np.sum((p0 + t[:, None] * axis - point) ** 2, axis=1) < radius * radius
+    return np.sum((nearest - point) ** 2, axis=1) < radius * radius
 
 
 def coherent_order(origin: np.ndarray, toward: np.ndarray) -> np.ndarray:
