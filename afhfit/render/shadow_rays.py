@@ -12,10 +12,12 @@ The rays are Embree's, from the library the ``embreex`` wheel ships, called thro
 Embree one Python indexing at a time). Seen along a ray, a round fibre of diameter d is a band of
 width d across its projected axis, whatever its orientation: Embree's flat linear curves are that
 band, facing each ray, so one structure over the whole groom serves the camera's rays and every
-light's. (Triangle ribbons laid across one light's direction, built per light and culled to the
-fibres in front of the fragments, gave the same answer on all but 0.3% of the visible weight of
-the 100k wig, and cost 2-3 s a light to lay out and build; the curves' structure takes 1.5 s for
-all of them, and is cast against 1.4-3.5x faster, its boxes fitted to the fibres.)
+light's. Triangle ribbons laid across one light's direction, built per light and culled to the
+fibres in front of the fragments, cost 2-3 s a light to lay out and build; the curves' structure
+takes 1.5 s for all, and a ray about 1.3 us, 1.5x less. They also agree better with the path
+tracer: Mitsuba's own intersector (``linearcurve``), cast from the same points of the 100k wig
+toward the front light, disagrees with the curves on 0.03% of the visible weight, with the
+ribbons on 0.34%.
 
 The fragment's own fibre is not in the way of its own light: Mitsuba's round curves report no hit
 from inside a fibre, and the light that crosses the own fibre is the fibre scattering function's
