@@ -1,7 +1,7 @@
 """Renderer benchmark: precompute and render times, fragment counts and memory for the 100k wig.
 
 For each film size and light count: ``prepare_scene`` (visibility, hair counts, angles; cache
-off) timed with its peak traced memory, then ``render_linear``, jitted, timed after its first
+off) timed, then again for its peak traced memory, then ``render_linear``, jitted, timed after its first
 (compiling) call, with two shaders: ``LobeCostShader`` (three Gaussian lobes, about thirty
 transcendental operations per fragment and light: the renderer's own cost) and the AFC shader
 with its default preset (the real one). Prints a table and writes benchmarks/results/render.json.
@@ -100,10 +100,13 @@ def make_scene(size: int, n_lights: int):
 def measure(groom, size: int, n_lights: int) -> dict:
     """Times (s), counts and memory (MB) of preparing and rendering one configuration."""
     scene = make_scene(size, n_lights)
-    tracemalloc.start()
     start = time.perf_counter()
     prepared = prepare_scene(scene, groom)
     precompute = time.perf_counter() - start
+    # the peak from a second, traced preparation: tracing every allocation serialises the threads
+    # (the 8-light preparation of the 100k wig: 109 s traced, 52 s untraced)
+    tracemalloc.start()
+    prepare_scene(scene, groom)
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
 
