@@ -145,7 +145,7 @@ def test_agrees_with_mitsubas_intersector(tmp_path):
     theirs = np.array([not scene.ray_test(mi.Ray3f(mi.Point3f(*map(float, p)), mi.Vector3f(*map(float, -LIGHT))))
                        for p in points])
     assert 0.2 < theirs.mean() < 0.8  # the test says something: both outcomes are common
-    assert np.mean(ours == theirs) > 0.97, (ours.mean(), theirs.mean())
+    assert np.mean(ours == theirs) > 0.995, (ours.mean(), theirs.mean())  # all 1500 agree (the ribbons: 99.4%)
 
 
 def test_first_hits_are_the_nearest_band_a_ray_crosses():
