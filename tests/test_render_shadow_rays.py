@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, seen_directly
+from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, seen_directly, width_rays
 from afhfit.render.shadows import segment_starts
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
@@ -59,8 +59,8 @@ def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, -r, 0.2]]), DIAMETER)
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
-    seen = seen_across_width(FibreScene(groom), np.array([0.0, 0.0, 10.0]), point, tangent, np.array([DIAMETER]),
-                             np.array([[0.0, 0.0, 1.0]]), own_segments(groom, point, np.zeros(1, np.int64)))
+    rays = width_rays(groom, point, tangent, np.array([DIAMETER]), np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]))
+    seen = seen_across_width(FibreScene(groom), np.array([0.0, 0.0, 10.0]), rays)
     np.testing.assert_array_equal(seen[:, 0], [True, True, False, False])
     np.testing.assert_array_equal(seen_share(seen), [[2.0, 2.0, 0.0, 0.0]])
     np.testing.assert_array_equal(seen_share(np.zeros((4, 2), bool)), np.ones((2, 4)))  # none seen: alike
@@ -76,8 +76,8 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, aside * r, 0.2]]), DIAMETER)
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
-    result = lit_across_width(FibreScene(groom), np.array([0.0, 0.0, -1.0]), point, tangent, np.array([DIAMETER]),
-                              np.array([[0.0, 0.0, 1.0]]), own_segments(groom, point, np.zeros(1, np.int64)))
+    rays = width_rays(groom, point, tangent, np.array([DIAMETER]), np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]))
+    result = lit_across_width(FibreScene(groom), np.array([0.0, 0.0, -1.0]), rays)
     assert result.shape == (4, 1)
     np.testing.assert_array_equal(result[:, 0], lit)
 

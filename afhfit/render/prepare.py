@@ -39,8 +39,8 @@ from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, rasterise
 from .geometry import shading_geometry
-from .shadow_rays import FibreScene, lit_across_width, own_segments, seen_across_width
-from .shadows import build_grid, grid_layout, look_up_counts, shadow_grid
+from .shadow_rays import FibreScene, lit_across_width, seen_across_width, width_rays
+from .shadows import look_up_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
 PROGRESS_SEGMENTS = 200_000  # grooms of at least this many points report each step on stderr
@@ -96,17 +96,16 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     try:
         start = time.perf_counter()
         frags = cache.load_fragments(key) if cache else None
-        grids, segment = {}, None  # segment: each fragment's segment, which its rays step over
+        grids, rays = {}, None  # rays: where the fragments' rays start, for the camera's and the lights'
         if frags is None:
             g = loaded.groom()
             grids = {j: beside.submit(shadow_grid, g, lights[j].direction, settings.shadow_resolution) for j in missing}
             with progress(f"visibility of {g.n_strands} strands at {scene.camera.width}x{scene.camera.height}", is_big(g)):
                 fibres = FibreScene(g)
                 frags = rasterise(scene.camera, g, settings.antialias, settings.min_weight)
-                segment = own_segments(g, frags.position, frags.strand_id)
-                seen = seen_across_width(fibres, scene.camera.origin, frags.position, frags.tangent, frags.diameter,
-                                         direction_to_camera(scene.camera, frags.position), segment)
-                frags = dataclasses.replace(frags, seen_across=seen)
+                rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id,
+                                  direction_to_camera(scene.camera, frags.position))
+                frags = dataclasses.replace(frags, seen_across=seen_across_width(fibres, scene.camera.origin, rays))
             for grid in grids.values():  # not started yet: built below on every core
                 grid.cancel()
             if cache:
@@ -118,15 +117,14 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         if missing:
             g = loaded.groom()
             fibres = FibreScene(g) if fibres is None else fibres
-            segment = own_segments(g, frags.position, frags.strand_id) if segment is None else segment
+            if rays is None:
+                rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
 
             def counts_toward(j):
-                layout = grid_layout(g, lights[j].direction, settings.shadow_resolution)
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
-                grid = built if built is not None else build_grid(g, layout)
-                in_front, behind = look_up_counts(grid, layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_across_width(fibres, lights[j].direction, frags.position, frags.tangent, frags.diameter,
-                                       to_camera, segment)
+                grid = built if built is not None else shadow_grid(g, lights[j].direction, settings.shadow_resolution)
+                in_front, behind = look_up_counts(grid, grid.layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
+                lit = lit_across_width(fibres, lights[j].direction, rays)
                 return np.concatenate([np.stack([in_front, behind]), lit])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):

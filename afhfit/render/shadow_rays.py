@@ -40,6 +40,7 @@ import ctypes
 import ctypes.util
 import functools
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -208,23 +209,40 @@ def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray
     return (position + 0.5 * diameter[:, None] * surface).astype(np.float32)
 
 
-def lit_across_width(fibres: FibreScene, direction: np.ndarray, position: np.ndarray, tangent: np.ndarray,
-                     diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class WidthRays:
+    """Where the rays of F fragments start: the middle of each of the WIDTH_PARTS equal parts of
+    each fibre's width as the camera sees it, from h = -1 to 1 (:func:`seen_surface`), part-major:
+    ``origin`` (WIDTH_PARTS * F, 3) float32 and ``own_segment`` (WIDTH_PARTS * F,), the segment
+    each lies on (:func:`own_segments`). They depend on the camera alone: one set serves the
+    camera's rays and every light's."""
+
+    origin: np.ndarray
+    own_segment: np.ndarray
+
+
+def width_rays(groom: Groom, position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray,
+               strand_id: np.ndarray, to_camera: np.ndarray) -> WidthRays:
+    """The :class:`WidthRays` of fragments at ``position`` on the strands ``strand_id``."""
+    middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
+    origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
+    return WidthRays(origin, np.tile(own_segments(groom, position, strand_id), WIDTH_PARTS))
+
+
+def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: WidthRays) -> np.ndarray:
     """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
     the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
-    (:func:`across_width`, :func:`lit_directly`).
+    (:func:`lit_directly`).
 
     Why per part: the light a fibre passes on under a light from behind or beside leaves it
     mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
     from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
     has what one, two, four and eight parts measured).
     """
-    cast = lambda origin, segment: lit_directly(fibres, direction, origin, segment)  # noqa: E731
-    return across_width(cast, position, tangent, diameter, to_camera, own_segment)
+    return lit_directly(fibres, direction, rays.origin, rays.own_segment).reshape(WIDTH_PARTS, -1)
 
 
-def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, position: np.ndarray, tangent: np.ndarray,
-                      diameter: np.ndarray, to_camera: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, rays: WidthRays) -> np.ndarray:
     """Whether the camera sees each of the WIDTH_PARTS parts of each fibre's width: (WIDTH_PARTS,
     F) bool, by a ray from the middle of each part to the camera (:func:`seen_directly`).
 
@@ -235,8 +253,7 @@ def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, position: n
     light at 0.96x Mitsuba's on the blond 100k wig and 0.91x on the brown, the parts seen 0.98x
     and 0.97x).
     """
-    cast = lambda origin, segment: seen_directly(fibres, camera_origin, origin, segment)  # noqa: E731
-    return across_width(cast, position, tangent, diameter, to_camera, own_segment)
+    return seen_directly(fibres, camera_origin, rays.origin, rays.own_segment).reshape(WIDTH_PARTS, -1)
 
 
 def lit_directly(fibres: FibreScene, direction: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
@@ -339,13 +356,3 @@ def coherent_order(origin: np.ndarray, toward: np.ndarray) -> np.ndarray:
             cells = (cells | (cells << np.uint64(bits))) & np.uint64(mask)  # spread: a zero bit between
         code |= cells << np.uint64(shift)
     return np.argsort(code, kind="stable")
-
-
-def across_width(cast, position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray,
-                 own_segment: np.ndarray) -> np.ndarray:
-    """``cast(origin, own_segment)`` (a ray test, (N,) bool) from the middle of each of the
-    WIDTH_PARTS equal parts of each fibre's width as the camera sees it, from h = -1 to 1
-    (:func:`seen_surface`), in one call: (WIDTH_PARTS, F) bool."""
-    middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
-    origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
-    return cast(origin, np.tile(own_segment, WIDTH_PARTS)).reshape(WIDTH_PARTS, len(position))
