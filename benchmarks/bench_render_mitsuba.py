@@ -77,7 +77,7 @@ def main():
 
     # Mitsuba at several sample counts, the same bsdf as the references.
     settings = json.loads((Path(light.reference).parent / "settings.json").read_text())
-    curves = mitsuba_reference.curve_file(groom)
+    curves = mitsuba_reference.curve_files(groom)
     for spp in [int(s) for s in args.spp.split(",")]:
         start = time.perf_counter()
         rgba = mitsuba_reference.render_reference(

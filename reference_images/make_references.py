@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from afhfit.errors import InputError  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
 from afhfit.reference import BLOND_HAIR, BROWN_HAIR, relative_rmse, render_reference, select_variant  # noqa: E402
-from afhfit.reference.mitsuba import CURVE_SHAPE, POLYLINE_PIECES, curve_file, groom_digest  # noqa: E402
+from afhfit.reference.mitsuba import CURVE_SHAPE, MAX_SPANS_PER_SHAPE, POLYLINE_PIECES, curve_files, groom_digest  # noqa: E402
 from afhfit.scene import load_scene  # noqa: E402
 
 HAIR = {"blond": BLOND_HAIR, "brown": BROWN_HAIR}
@@ -135,7 +135,7 @@ def noise_by_scale(first: np.ndarray, second: np.ndarray, sizes=(1, 2, 4, 8, 16)
             for k in sizes if min(first.shape[:2]) // k >= 4}
 
 
-def timed_render(scene, groom, light, settings: dict, seed: int, curves: Path):
+def timed_render(scene, groom, light, settings: dict, seed: int, curves: tuple[Path, ...]):
     """(image, wall seconds, CPU seconds of this process: every render thread)."""
     wall, cpu = time.perf_counter(), time.process_time()
     image = render_reference(scene, groom, light, seed=seed, curves=curves, **settings)
@@ -165,7 +165,7 @@ def render_command(args: argparse.Namespace) -> dict:
 
     start = time.perf_counter()
     groom = load_groom(scene.groom)
-    curves = curve_file(groom)
+    curves = curve_files(groom)
     groom_seconds = time.perf_counter() - start
     print(f"groom: {groom.n_strands} strands, {groom.n_points} points ({groom_seconds:.1f} s)", flush=True)
 
@@ -176,7 +176,8 @@ def render_command(args: argparse.Namespace) -> dict:
         "renderer": {"mitsuba": mi.__version__, "variant": variant, "integrator": "path",
                      "sampler": "independent", "rfilter": "box", "hide_emitters": True,
                      "shape": f"{CURVE_SHAPE} along the groom's polylines (afhfit.reference.mitsuba.polyline_bspline, "
-                              f"{POLYLINE_PIECES} pieces per segment)"},
+                              f"{POLYLINE_PIECES} pieces per segment), {len(curves)} shapes of at most "
+                              f"{MAX_SPANS_PER_SHAPE} spans"},
         "bsdf": {"type": "hair", **bsdf},
         "hair": args.hair,
         "spp": args.spp,

@@ -58,12 +58,13 @@ def test_scene_dict_matches_the_scene(tmp_path):
     curves = tmp_path / "c.txt"
     curves.write_text("0 -2 0 0.02\n0 -1 0 0.02\n0 1 0 0.02\n0 2 0 0.02\n")  # a B-spline needs 4 points
     d = mitsuba_scene_dict(scene, None, scene.lights[0], bsdf={"eumelanin": 0.3}, spp=4,
-                           max_depth=12, seed=3, width=16, height=8, curves=curves)
+                           max_depth=12, seed=3, width=16, height=8, curves=[curves])
     assert d["sensor"]["fov_axis"] == "x" and d["sensor"]["fov"] == 30.0
     assert (d["sensor"]["film"]["width"], d["sensor"]["film"]["height"]) == (16, 8)
     assert d["sensor"]["film"]["pixel_format"] == "rgba"
     assert d["integrator"] == {"type": "path", "max_depth": 12, "hide_emitters": True}
-    assert d["hair"]["type"] == "bsplinecurve" and d["hair"]["bsdf"]["type"] == "hair"
+    assert d["hair_00000"]["type"] == "bsplinecurve" and d["hair_bsdf"]["type"] == "hair"
+    assert d["hair_00000"]["bsdf"] == {"type": "ref", "id": "hair_bsdf"}
     np.testing.assert_allclose(d["light"]["direction"], scene.lights[0].direction)
     assert mi.load_dict(d) is not None
 
@@ -145,7 +146,7 @@ def test_variant_choice_and_bad_settings_are_clear_errors():
         select_variant("no_such_variant")
     scene = make_scene()
     with pytest.raises(InputError, match="spp"):
-        mitsuba_scene_dict(scene, None, scene.lights[0], bsdf={}, spp=0, max_depth=8, seed=0, curves="x.txt")
+        mitsuba_scene_dict(scene, None, scene.lights[0], bsdf={}, spp=0, max_depth=8, seed=0, curves=["x.txt"])
 
 
 def test_relative_rmse_is_zero_for_equal_images_and_scale_free():
@@ -161,3 +162,43 @@ def test_relative_rmse_is_zero_for_equal_images_and_scale_free():
     assert relative_rmse(a, b) == pytest.approx(relative_rmse(scaled, scaled_b))
     with pytest.raises(ValueError, match="alpha"):
         relative_rmse(a * 0.0, b * 0.0)
+
+
+def shading_axes_near_the_tips(groom, rays: int, seed: int = 0):
+    """|cos| of the angle between the fibre axis Mitsuba's hair BSDF is given (the shading frame's
+    t) and the strand's last segment, at hits within two diameters of the tips of ``rays`` strands
+    of ``groom`` (rendered as the references are: reference.mitsuba.curve_files)."""
+    from afhfit.reference import select_variant
+    from afhfit.reference.mitsuba import curve_files
+
+    select_variant("scalar_rgb")
+    scene = mi.load_dict({"type": "scene", **{
+        f"s{k}": {"type": "bsplinecurve", "filename": str(path)} for k, path in enumerate(curve_files(groom))}})
+    rng = np.random.default_rng(seed)
+    strands = rng.choice(groom.n_strands, rays, replace=False)
+    tip, before = groom.points[groom.offsets[strands + 1] - 1], groom.points[groom.offsets[strands + 1] - 2]
+    axis = (tip - before) / np.linalg.norm(tip - before, axis=1, keepdims=True)
+    diameter = groom.diameters[groom.offsets[strands + 1] - 1]
+    target = tip - axis * (rng.uniform(0.2, 2.0, rays) * diameter)[:, None]
+    side = np.cross(axis, rng.normal(size=(rays, 3)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    cosines = []
+    for k in range(rays):  # from 0.7 diameters beside the axis, toward it: the strand's own surface
+        origin = target[k] + 0.7 * diameter[k] * side[k]
+        si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, origin)), mi.Vector3f(*map(float, -side[k]))))
+        if si.is_valid() and si.t < 0.3 * diameter[k]:
+            cosines.append(abs(float(np.dot(np.array(si.sh_frame.t).ravel(), axis[k]))))
+    return np.array(cosines)
+
+
+def test_the_references_shade_strand_ends_along_their_own_fibre():
+    """Mitsuba 3.9.1 gives some hits near a strand's end the frame of another strand, the more
+    often the larger the shape (module docstring of reference.mitsuba): 15% of them on 20,000
+    strands of the wig in one shape. Cut into shapes of MAX_SPANS_PER_SHAPE spans, hardly any."""
+    from afhfit.groom import load_groom
+    from afhfit.scene import GroomSettings
+
+    groom = load_groom(GroomSettings(path="procedural:wig", strands=20_000, seed=0))
+    cosines = shading_axes_near_the_tips(groom, rays=400)
+    assert len(cosines) > 300
+    assert np.mean(cosines < 0.9) <= 0.01, f"{np.mean(cosines < 0.9):.1%} of the hits near the tips shaded off their fibre"

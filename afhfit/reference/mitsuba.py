@@ -18,6 +18,17 @@ alone bows away from the chords by a fibre's diameter (on the 100k wig: median 0
 percentile 0.0055, diameter 0.004), outward on a convex head; the references then showed a
 different groom, its silhouette lit by a back light a pixel further out (afhfit's direct light
 under the `back` light 1.27x Mitsuba's, 0.96x against the polyline's own curves).
+
+Why the groom is cut into shapes of at most MAX_SPANS_PER_SHAPE spans: in one large
+``bsplinecurve`` Mitsuba 3.9.1 shades some hits near the end of a strand with the frame of another
+strand (the fibre axis its ``hair`` BSDF takes is then anywhere), more often the more spans the
+shape holds: aimed at the last 2 diameters of 20,000 strands of the wig, 15% of the hits with all
+of them in one shape, 0.5% with 625 strands a shape, 0.1% with 62 (the same ray, with its strand
+alone in a shape, is shaded right). As one shape, the 100k wig's references had 1.3% of their
+camera hits (9.7% of those in the strands' last spans) more than 25 degrees off the fibre, and the
+direct light of the ``back`` lights was 3.3% brighter than in 128 shapes (sparkles along the
+hair's lower edge: 4% of that light came from within 2 diameters of a tip); the other lights moved
+0.7% or less. 2**16 spans is 117 shapes for the wig; 465 shapes crashed Mitsuba's llvm render.
 """
 
 from __future__ import annotations
@@ -51,6 +62,7 @@ VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 
 CURVE_SHAPE = "bsplinecurve"  # not linearcurve: see the module docstring
 POLYLINE_PIECES = 4  # B-spline knots per polyline segment: the curve within ~0.1 diameter of it
+MAX_SPANS_PER_SHAPE = 2**16  # B-spline spans in one shape (and one strand more): module docstring
 # Where curve files are cached, one per groom (named by a hash of its arrays).
 CURVE_CACHE = Path(tempfile.gettempdir()) / "afhfit-mitsuba-curves"
 
@@ -170,17 +182,28 @@ def polyline_bspline(groom, pieces: int = POLYLINE_PIECES):
     return interpolating_bspline(Groom(points[:, :3].astype(np.float32), points[:, 3].astype(np.float32), offsets))
 
 
-def curve_file(groom, directory: Path | None = None) -> Path:
-    """The groom as a Mitsuba ``bsplinecurve`` text file that follows its polyline
-    (:func:`polyline_bspline`), written once per groom and then reused."""
+def curve_files(groom, directory: Path | None = None) -> tuple[Path, ...]:
+    """The groom as Mitsuba ``bsplinecurve`` text files that follow its polyline
+    (:func:`polyline_bspline`), each of whole consecutive strands and at most MAX_SPANS_PER_SHAPE
+    spans (plus one strand's), written once per groom and then reused."""
     from ..groom.mitsuba import write_mitsuba_curves
+    from ..groom.strands import Groom
 
     directory = Path(directory) if directory is not None else CURVE_CACHE
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"polyline{POLYLINE_PIECES}-bspline-{groom_digest(groom)}.txt"
-    if not path.exists():
-        write_mitsuba_curves(polyline_bspline(groom), path)  # atomic: never half a file
-    return path
+    folder = directory / f"polyline{POLYLINE_PIECES}-bspline-{groom_digest(groom)}-{MAX_SPANS_PER_SHAPE}"
+    folder.mkdir(parents=True, exist_ok=True)
+    spans = (np.diff(groom.offsets) - 1) * POLYLINE_PIECES
+    shape_of_strand = (np.cumsum(spans) - spans) // MAX_SPANS_PER_SHAPE
+    firsts = np.concatenate([[0], np.flatnonzero(np.diff(shape_of_strand)) + 1, [groom.n_strands]])
+    paths = []
+    for k, (first, end) in enumerate(zip(firsts[:-1], firsts[1:])):
+        path = folder / f"{k:05d}.txt"
+        if not path.exists():
+            start, stop = groom.offsets[first], groom.offsets[end]
+            strands = Groom(groom.points[start:stop], groom.diameters[start:stop], groom.offsets[first:end + 1] - start)
+            write_mitsuba_curves(polyline_bspline(strands), path)  # atomic: never half a file
+        paths.append(path)
+    return tuple(paths)
 
 
 def rgb_spectrum(value) -> dict:
@@ -198,14 +221,15 @@ def mitsuba_scene_dict(
     seed: int,
     width: int | None = None,
     height: int | None = None,
-    curves: Path | str | None = None,
+    curves=None,
     sampler: str = "independent",
 ) -> dict:
     """A Mitsuba 3 scene dictionary for ``scene``'s camera, ``groom`` and one directional ``light``.
 
     ``bsdf`` is a Mitsuba BSDF dictionary (``type`` defaults to ``"hair"``); ``width``/``height``
-    override the camera's resolution (the field of view stays horizontal). ``curves`` is an
-    existing linearcurve file for ``groom``; by default one is written to a cache. ``sampler`` is
+    override the camera's resolution (the field of view stays horizontal). ``curves``: existing
+    ``bsplinecurve`` files of ``groom`` (:func:`curve_files`, one shape each, sharing the BSDF
+    ``hair_bsdf``); by default they are written to a cache. ``sampler`` is
     a Mitsuba sampler plugin name. A variant is selected (:func:`select_variant`) if none is set.
     """
     import mitsuba as mi
@@ -245,10 +269,10 @@ def mitsuba_scene_dict(
             "direction": [float(v) for v in light.direction],
             "irradiance": rgb_spectrum(light.irradiance),
         },
-        "hair": {
-            "type": CURVE_SHAPE,
-            "filename": str(curves if curves is not None else curve_file(groom)),
-            "bsdf": {"type": "hair", **bsdf},
+        "hair_bsdf": {"type": "hair", **bsdf},
+        **{
+            f"hair_{k:05d}": {"type": CURVE_SHAPE, "filename": str(path), "bsdf": {"type": "ref", "id": "hair_bsdf"}}
+            for k, path in enumerate(curve_files(groom) if curves is None else curves)
         },
     }
 
@@ -271,7 +295,7 @@ def render_reference(
     height: int | None = None,
     spp_per_pass: int = 64,
     variant: str | None = None,
-    curves: Path | str | None = None,
+    curves=None,
     sampler: str = "independent",
 ) -> np.ndarray:
     """Path-trace one light: linear RGBA float32 (H, W, 4), A = hair coverage (fraction of samples).
