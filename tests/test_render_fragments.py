@@ -129,6 +129,25 @@ def test_fibres_behind_an_opaque_one_are_dropped_and_accounted_for():
     assert frags.stats["dropped_weight_fraction"] < 1e-6
     np.testing.assert_allclose(frags.alpha[31:33, 12:48], 1.0, atol=1e-6)
 
+def test_a_thick_mat_of_thin_fibres_is_opaque():
+    """Ten layers of sub-pixel fibres in random directions over a square: every pixel well inside
+    it is covered (transmittance through fibres at random ~ e^-10). The
+    sampled masks make a covered cell's weights add up to 1 only on average; capped at 1 where
+    they exceed it and left where they fall short, the pixels read 0.97 instead."""
+    cam = camera()
+    rng = np.random.default_rng(0)
+    n = 6000
+    middle = rng.uniform(-0.35, 0.35, (n, 2))
+    angle = rng.uniform(0.0, np.pi, n)
+    half = 0.5 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    depth = rng.uniform(-0.5, 0.5, n)
+    starts = np.column_stack([middle - 0.2 * half, depth])
+    ends = np.column_stack([middle + 0.2 * half, depth])
+    frags = rasterise(cam, fibres(*zip(starts, ends), diameter=np.full(n, 0.004)), 2, min_weight=1e-4)
+    inside = frags.alpha[26:38, 26:38]  # film rows and columns of world x, y within 0.25 of the middle
+    assert inside.min() > 0.99
+    assert inside.mean() == pytest.approx(1.0, abs=2e-3)
+
 
 def test_light_fragments_are_dropped_but_stay_in_alpha():
     cam = camera()

@@ -293,7 +293,7 @@ def render_reference(
     seed: int = 0,
     width: int | None = None,
     height: int | None = None,
-    spp_per_pass: int = 64,
+    spp_per_pass: int = 32,
     variant: str | None = None,
     curves=None,
     sampler: str = "independent",
@@ -301,7 +301,9 @@ def render_reference(
     """Path-trace one light: linear RGBA float32 (H, W, 4), A = hair coverage (fraction of samples).
 
     The samples are taken in passes of at most ``spp_per_pass`` (each with its own seed) and
-    averaged, which keeps the memory of a wavefront (llvm) render bounded.
+    averaged, which keeps the memory of a wavefront (llvm) render bounded (and Mitsuba 3.9.1's
+    llvm variant crashed in the second of two 64-spp passes at 256 x 256 over the wig's 117
+    shapes; 32-spp passes ran).
     """
     import mitsuba as mi
 

@@ -494,10 +494,16 @@ def composite(cell: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarr
     free = np.where(mine > 0, np.bitwise_count(mask & ~covered_before) / np.maximum(mine, 1),
                     np.bitwise_count(~covered_before) / MASK_SIDE**2)
     weight = alpha * free
-    # the areas are exact and the masks sampled, so a cell's weights may add up to a little more
-    # than the cell: scaled back to it, coverage never exceeds 1
+    # The areas are exact and the masks sampled, so a cell's weights add up to its coverage only
+    # on average: a cell its fibres cover at every sub-sample sums to 1.00 on average, but to
+    # between 0.88 and 1.14 (5th-95th percentile). Such a cell is covered (dense hair is opaque), so
+    # its weights are scaled to add up to 1; any other cell's are scaled back where they add up to
+    # more than 1, so that coverage never exceeds 1. Capping the covered cells alone, as before, left
+    # the wig's interior pixels 2.9% transparent (alpha 0.971, where Mitsuba's rays meet hair always).
     starts = _run_starts(cell)
-    return weight / _per_entry(np.maximum(_sum_runs(weight, starts), 1.0), starts, len(cell))
+    total = _sum_runs(weight, starts)
+    covered = np.bitwise_count(np.bitwise_or.reduceat(mask, starts)) == MASK_SIDE**2 if len(starts) else total > 0
+    return weight / _per_entry(np.where(covered, np.maximum(total, 1e-30), np.maximum(total, 1.0)), starts, len(cell))
 
 
 def masks_in_front(cell: np.ndarray, mask: np.ndarray) -> np.ndarray:
