@@ -202,3 +202,29 @@ def test_the_references_shade_strand_ends_along_their_own_fibre():
     cosines = shading_axes_near_the_tips(groom, rays=400)
     assert len(cosines) > 300
     assert np.mean(cosines < 0.9) <= 0.01, f"{np.mean(cosines < 0.9):.1%} of the hits near the tips shaded off their fibre"
+
+
+def test_curve_files_hold_every_strand_once_in_bounded_shapes(monkeypatch):
+    import afhfit.reference.mitsuba as reference
+    from afhfit.groom.mitsuba import read_mitsuba_curves
+
+    monkeypatch.setattr(reference, "MAX_SPANS_PER_SHAPE", 40)
+    rng = np.random.default_rng(1)
+    counts = rng.integers(2, 9, 30)
+    points = np.cumsum(rng.normal(size=(counts.sum(), 3)), axis=0).astype(np.float32)
+    groom = Groom(points, np.full(len(points), 0.01, np.float32), np.concatenate([[0], np.cumsum(counts)]))
+    paths = reference.curve_files(groom)
+    spans = (counts - 1) * reference.POLYLINE_PIECES
+    assert len(paths) > 1
+    first = 0
+    for path in paths:
+        shape = read_mitsuba_curves(path)
+        end = first + shape.n_strands - 1  # the last strand of each file is the guard
+        assert spans[first:end - 1].sum() < reference.MAX_SPANS_PER_SHAPE  # all but its last strand fit
+        start, stop = groom.offsets[first], groom.offsets[end]
+        expected = reference.polyline_bspline(Groom(points[start:stop], groom.diameters[start:stop], groom.offsets[first:end + 1] - start))
+        np.testing.assert_allclose(shape.points[:len(expected.points)], expected.points, rtol=1e-6, atol=1e-6)
+        guard = shape.points[len(expected.points):]
+        assert len(guard) == 4 and np.ptp(guard, axis=0).max() < 1e-4 and shape.diameters[-1] < 1e-4
+        first = end
+    assert first == groom.n_strands

@@ -28,7 +28,7 @@ alone in a shape, is shaded right). As one shape, the 100k wig's references had 
 camera hits (9.7% of those in the strands' last spans) more than 25 degrees off the fibre, and the
 direct light of the ``back`` lights was 3.3% brighter than in 128 shapes (sparkles along the
 hair's lower edge: 4% of that light came from within 2 diameters of a tip); the other lights moved
-0.7% or less. 2**16 spans is 117 shapes for the wig; 465 shapes crashed Mitsuba's llvm render.
+0.7% or less. 2**16 spans is 117 shapes for the wig.
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 CURVE_SHAPE = "bsplinecurve"  # not linearcurve: see the module docstring
 POLYLINE_PIECES = 4  # B-spline knots per polyline segment: the curve within ~0.1 diameter of it
 MAX_SPANS_PER_SHAPE = 2**16  # B-spline spans in one shape (and one strand more): module docstring
+GUARD_SIZE = 1e-5  # scene units: length and diameter of the strand that ends each curve file
 # Where curve files are cached, one per groom (named by a hash of its arrays).
 CURVE_CACHE = Path(tempfile.gettempdir()) / "afhfit-mitsuba-curves"
 
@@ -190,7 +191,7 @@ def curve_files(groom, directory: Path | None = None) -> tuple[Path, ...]:
     from ..groom.strands import Groom
 
     directory = Path(directory) if directory is not None else CURVE_CACHE
-    folder = directory / f"polyline{POLYLINE_PIECES}-bspline-{groom_digest(groom)}-{MAX_SPANS_PER_SHAPE}"
+    folder = directory / f"polyline{POLYLINE_PIECES}-bspline-{groom_digest(groom)}-shapes{MAX_SPANS_PER_SHAPE}-guarded"
     folder.mkdir(parents=True, exist_ok=True)
     spans = (np.diff(groom.offsets) - 1) * POLYLINE_PIECES
     shape_of_strand = (np.cumsum(spans) - spans) // MAX_SPANS_PER_SHAPE
@@ -201,9 +202,21 @@ def curve_files(groom, directory: Path | None = None) -> tuple[Path, ...]:
         if not path.exists():
             start, stop = groom.offsets[first], groom.offsets[end]
             strands = Groom(groom.points[start:stop], groom.diameters[start:stop], groom.offsets[first:end + 1] - start)
-            write_mitsuba_curves(polyline_bspline(strands), path)  # atomic: never half a file
+            write_mitsuba_curves(with_guard_strand(polyline_bspline(strands)), path)  # atomic: never half a file
         paths.append(path)
     return tuple(paths)
+
+
+def with_guard_strand(control):
+    """``control`` (B-spline control points as a Groom) and one more strand of negligible size
+    beyond its last point. Shading a strand's end, Mitsuba 3.9.1 reads control points past it (the
+    wrong frames in the module docstring); past a file's last strand that read crashed its llvm
+    render (in the second 64-spp pass of a 256 x 256 image over the wig's 117 shapes)."""
+    from ..groom.strands import Groom
+
+    guard = control.points[-1] + np.arange(4, dtype=np.float32)[:, None] * np.float32([GUARD_SIZE, 0.0, 0.0])
+    return Groom(np.concatenate([control.points, guard]), np.concatenate([control.diameters, np.full(4, GUARD_SIZE, np.float32)]),
+                 np.append(control.offsets, control.offsets[-1] + 4))
 
 
 def rgb_spectrum(value) -> dict:
@@ -293,7 +306,7 @@ def render_reference(
     seed: int = 0,
     width: int | None = None,
     height: int | None = None,
-    spp_per_pass: int = 32,
+    spp_per_pass: int = 64,
     variant: str | None = None,
     curves=None,
     sampler: str = "independent",
@@ -301,9 +314,7 @@ def render_reference(
     """Path-trace one light: linear RGBA float32 (H, W, 4), A = hair coverage (fraction of samples).
 
     The samples are taken in passes of at most ``spp_per_pass`` (each with its own seed) and
-    averaged, which keeps the memory of a wavefront (llvm) render bounded (and Mitsuba 3.9.1's
-    llvm variant crashed in the second of two 64-spp passes at 256 x 256 over the wig's 117
-    shapes; 32-spp passes ran).
+    averaged, which keeps the memory of a wavefront (llvm) render bounded.
     """
     import mitsuba as mi
 
