@@ -37,8 +37,13 @@ DEEP_VOLUME = 1e4  # fibres behind a point that make the volume beneath it semi-
 # shadow ray finds it (render/shadow_rays.lit_across_width, research.visibility_across). On the
 # blond 100k wig, the direct light under back_left / top_back against Mitsuba's: one part 1.35x /
 # 1.36x, two 1.16x / 1.23x, four 1.07x / 1.14x, eight 1.10x (back_left); four, weighed by the
-# camera's rays too (render/prepare.seen_share), 0.91x / 1.04x.
-WIDTH_PARTS = 4
+# camera's rays too (render/prepare.seen_share), 0.91x / 1.04x. With the references re-rendered
+# and cells covered at every sub-sample opaque (2026-12-21): four 0.93x / 1.06x, right 1.06x;
+# eight 0.97x / 1.00x, right 1.02x (brown: back_left 0.92x -> 0.96x, top_back 1.04x -> 1.00x).
+# Under side light the light reaching the camera leaves near the fibre's edge (|h| > 0.5 holds
+# 88% of it under `right`) where the shadow changes fastest across the width, and a quarter's
+# middle ray misjudged it. Eight parts cost twice the rays of four.
+WIDTH_PARTS = 8
 
 
 class ShadingGeometry(eqx.Module):
