@@ -6,6 +6,7 @@ import pytest
 from afhfit.groom.strands import Groom
 from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, seen_directly, width_rays
 from afhfit.render.shadows import segment_starts
+from afhfit.shading.base import WIDTH_PARTS
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
 DIAMETER = 0.01
@@ -61,13 +62,17 @@ def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
     rays = width_rays(groom, point, tangent, np.array([DIAMETER]), np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]))
     seen = seen_across_width(FibreScene(groom), np.array([0.0, 0.0, 10.0]), rays)
-    np.testing.assert_array_equal(seen[:, 0], [True, True, False, False])
-    np.testing.assert_array_equal(seen_share(seen), [[2.0, 2.0, 0.0, 0.0]])
-    np.testing.assert_array_equal(seen_share(np.zeros((4, 2), bool)), np.ones((2, 4)))  # none seen: alike
+    np.testing.assert_array_equal(seen[:, 0], halves(True, False))
+    np.testing.assert_array_equal(seen_share(seen), [halves(2.0, 0.0)])
+    np.testing.assert_array_equal(seen_share(np.zeros((WIDTH_PARTS, 2), bool)), np.ones((2, WIDTH_PARTS)))  # none seen: alike
 
 
-@pytest.mark.parametrize("aside, lit", [(-1.0, [True, True, False, False]), (1.0, [False, False, True, True]),
-                                        (3.0, [True, True, True, True])])
+def halves(h_below_0, h_above_0) -> list:
+    """A value per part of the width, from h = -1 to 1: the first for the parts of h < 0."""
+    return [h_below_0] * (WIDTH_PARTS // 2) + [h_above_0] * (WIDTH_PARTS // 2)
+
+
+@pytest.mark.parametrize("aside, lit", [(-1.0, halves(True, False)), (1.0, halves(False, True)), (3.0, halves(True, True))])
 def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     """Fibre 0 along x, seen from +z, lit from +z; a parallel fibre 0.2 toward the light, its
     axis ``aside`` radii along y, covers y in [aside - 1, aside + 1] radii of fibre 0's width. The
@@ -78,7 +83,7 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
     rays = width_rays(groom, point, tangent, np.array([DIAMETER]), np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]))
     result = lit_across_width(FibreScene(groom), np.array([0.0, 0.0, -1.0]), rays)
-    assert result.shape == (4, 1)
+    assert result.shape == (WIDTH_PARTS, 1)
     np.testing.assert_array_equal(result[:, 0], lit)
 
 

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from scipy import integrate
 
 from afhfit.errors import InputError
+from afhfit.shading.base import WIDTH_PARTS
 from afhfit.shading import SHADERS, geometry, research, shader_for
 from afhfit.shading import dual_scattering as ds
 
@@ -287,8 +288,10 @@ def test_lit_evenly_the_direct_light_is_that_share_of_the_fibre_function():
     shader, p = research.ResearchShader(), params(cuticle_tilt=3.0)
     whole = direct(shader, p, geometry(ti, tr, ph))
     lobes = {name: np.moveaxis(np.asarray(f), -1, 0) * np.cos(ti) for name, f in components(p, geometry(ti, tr, ph)).items()}
-    even = direct(shader, p, geometry(ti, tr, ph, lit_across=np.full(ti.shape + (4,), 0.3)))
-    mask = np.broadcast_to([1.0, 0.0, 0.0, 1.0], ti.shape + (4,))
+    even = direct(shader, p, geometry(ti, tr, ph, lit_across=np.full(ti.shape + (WIDTH_PARTS,), 0.3)))
+    edges = np.zeros(WIDTH_PARTS)
+    edges[[0, -1]] = 1.0  # the two outermost parts lit
+    mask = np.broadcast_to(edges, ti.shape + (WIDTH_PARTS,))
     part, rest = (direct(shader, p, geometry(ti, tr, ph, lit_across=m)) for m in (mask, 1.0 - mask))
     for name in research.LOBES:
         np.testing.assert_allclose(whole[name], lobes[name], rtol=1e-5, atol=1e-9)
@@ -301,7 +304,7 @@ def test_mirroring_the_view_mirrors_the_width():
     """Mirroring the scene in the plane of the fibre and the camera negates phi and swaps the
     two sides of the width (h -> -h): the direct light is the same."""
     ti, tr, ph = width_grid()
-    lit = np.random.default_rng(3).uniform(size=ti.shape + (4,))
+    lit = np.random.default_rng(3).uniform(size=ti.shape + (WIDTH_PARTS,))
     shader, p = research.ResearchShader(), params()
     a = sum(direct(shader, p, geometry(ti, tr, ph, lit_across=lit)).values())
     b = sum(direct(shader, p, geometry(ti, tr, -ph, lit_across=lit[..., ::-1])).values())
@@ -323,9 +326,10 @@ def test_the_primary_highlight_leaves_from_the_light_s_side_of_the_fibre():
     g = shading_geometry(tangent, to_camera, to_light, np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1, int))
     shader, p = research.ResearchShader(), params(azimuthal_roughness=0.2, cuticle_tilt=0.0)
     r = lambda lit: float(direct(shader, p, geometry(g.theta_i, g.theta_r, g.phi, lit_across=np.asarray(lit)[None, None]))["r"][1, 0, 0])  # noqa: E731
-    whole = r([1.0, 1.0, 1.0, 1.0])
-    assert r([1.0, 1.0, 0.0, 0.0]) > 0.95 * whole
-    assert r([0.0, 0.0, 1.0, 1.0]) < 0.05 * whole
+    half = WIDTH_PARTS // 2
+    whole = r([1.0] * WIDTH_PARTS)
+    assert r([1.0] * half + [0.0] * half) > 0.95 * whole
+    assert r([0.0] * half + [1.0] * half) < 0.05 * whole
 
 
 def test_flipping_the_fibre_flips_the_tilt():
