@@ -28,7 +28,7 @@ alone in a shape, is shaded right). As one shape, the 100k wig's references had 
 camera hits (9.7% of those in the strands' last spans) more than 25 degrees off the fibre, and the
 direct light of the ``back`` lights was 3.3% brighter than in 128 shapes (sparkles along the
 hair's lower edge: 4% of that light came from within 2 diameters of a tip); the other lights moved
-0.7% or less. 2**16 spans is 117 shapes for the wig.
+0.7% or less. 2**16 spans is 116 shapes for the wig.
 """
 
 from __future__ import annotations
@@ -211,7 +211,7 @@ def with_guard_strand(control):
     """``control`` (B-spline control points as a Groom) and one more strand of negligible size
     beyond its last point. Shading a strand's end, Mitsuba 3.9.1 reads control points past it (the
     wrong frames in the module docstring); past a file's last strand that read crashed its llvm
-    render (in the second 64-spp pass of a 256 x 256 image over the wig's 117 shapes)."""
+    render (in the second 64-spp pass of a 256 x 256 image over the wig's 116 shapes)."""
     from ..groom.strands import Groom
 
     guard = control.points[-1] + np.arange(4, dtype=np.float32)[:, None] * np.float32([GUARD_SIZE, 0.0, 0.0])
