@@ -225,6 +225,6 @@ def test_curve_files_hold_every_strand_once_in_bounded_shapes(monkeypatch):
         expected = reference.polyline_bspline(Groom(points[start:stop], groom.diameters[start:stop], groom.offsets[first:end + 1] - start))
         np.testing.assert_allclose(shape.points[:len(expected.points)], expected.points, rtol=1e-6, atol=1e-6)
         guard = shape.points[len(expected.points):]
-        assert len(guard) == 4 and np.ptp(guard, axis=0).max() < 1e-4 and shape.diameters[-1] < 1e-4
+        assert len(guard) == 4 and np.ptp(guard, axis=0).max() < 1e-5 * (1 + np.abs(guard).max()) and shape.diameters[-1] < 1e-4
         first = end
     assert first == groom.n_strands

@@ -214,7 +214,9 @@ def with_guard_strand(control):
     render (in the second 64-spp pass of a 256 x 256 image over the wig's 116 shapes)."""
     from ..groom.strands import Groom
 
-    guard = control.points[-1] + np.arange(4, dtype=np.float32)[:, None] * np.float32([GUARD_SIZE, 0.0, 0.0])
+    last = control.points[-1]
+    step = max(GUARD_SIZE, 16.0 * float(np.spacing(np.abs(last).max())))  # distinct points in float32 far out too
+    guard = last + np.arange(4, dtype=np.float32)[:, None] * np.float32([step, 0.0, 0.0])
     return Groom(np.concatenate([control.points, guard]), np.concatenate([control.diameters, np.full(4, GUARD_SIZE, np.float32)]),
                  np.append(control.offsets, control.offsets[-1] + 4))
 
