@@ -221,8 +221,7 @@ def test_curve_files_hold_every_strand_once_in_bounded_shapes(monkeypatch):
         shape = read_mitsuba_curves(path)
         end = first + shape.n_strands - 1  # the last strand of each file is the guard
         assert spans[first:end - 1].sum() < reference.MAX_SPANS_PER_SHAPE  # all but its last strand fit
-        start, stop = groom.offsets[first], groom.offsets[end]
-        expected = reference.polyline_bspline(Groom(points[start:stop], groom.diameters[start:stop], groom.offsets[first:end + 1] - start))
+        expected = reference.polyline_bspline(groom.strand_range(first, end))
         np.testing.assert_allclose(shape.points[:len(expected.points)], expected.points, rtol=1e-6, atol=1e-6)
         guard = shape.points[len(expected.points):]
         assert len(guard) == 4 and np.ptp(guard, axis=0).max() < 1e-5 * (1 + np.abs(guard).max()) and shape.diameters[-1] < 1e-4

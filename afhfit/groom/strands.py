@@ -31,6 +31,11 @@ class Groom:
     def strand_points(self, s: int) -> np.ndarray:
         return self.points[self.offsets[s] : self.offsets[s + 1]]
 
+    def strand_range(self, first: int, end: int) -> "Groom":
+        """The strands ``first`` to ``end - 1`` as a groom of their own."""
+        start, stop = self.offsets[first], self.offsets[end]
+        return Groom(self.points[start:stop], self.diameters[start:stop], self.offsets[first : end + 1] - start)
+
     def segments(self):
         """All line segments: ``(p0, p1, d0, d1, strand_id)``, shapes (G,3), (G,3), (G,), (G,), (G,)."""
         counts = np.diff(self.offsets)

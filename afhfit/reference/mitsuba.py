@@ -188,7 +188,6 @@ def curve_files(groom, directory: Path | None = None) -> tuple[Path, ...]:
     (:func:`polyline_bspline`), each of whole consecutive strands and at most MAX_SPANS_PER_SHAPE
     spans (plus one strand's), written once per groom and then reused."""
     from ..groom.mitsuba import write_mitsuba_curves
-    from ..groom.strands import Groom
 
     directory = Path(directory) if directory is not None else CURVE_CACHE
     folder = directory / f"polyline{POLYLINE_PIECES}-bspline-{groom_digest(groom)}-shapes{MAX_SPANS_PER_SHAPE}-guarded"
@@ -200,9 +199,7 @@ def curve_files(groom, directory: Path | None = None) -> tuple[Path, ...]:
     for k, (first, end) in enumerate(zip(firsts[:-1], firsts[1:])):
         path = folder / f"{k:05d}.txt"
         if not path.exists():
-            start, stop = groom.offsets[first], groom.offsets[end]
-            strands = Groom(groom.points[start:stop], groom.diameters[start:stop], groom.offsets[first:end + 1] - start)
-            write_mitsuba_curves(with_guard_strand(polyline_bspline(strands)), path)  # atomic: never half a file
+            write_mitsuba_curves(with_guard_strand(polyline_bspline(groom.strand_range(first, end))), path)  # atomic
         paths.append(path)
     return tuple(paths)
 
@@ -212,13 +209,13 @@ def with_guard_strand(control):
     beyond its last point. Shading a strand's end, Mitsuba 3.9.1 reads control points past it (the
     wrong frames in the module docstring); past a file's last strand that read crashed its llvm
     render (in the second 64-spp pass of a 256 x 256 image over the wig's 116 shapes)."""
-    from ..groom.strands import Groom
+    from ..groom.common import groom_from_counts
 
     last = control.points[-1]
     step = max(GUARD_SIZE, 16.0 * float(np.spacing(np.abs(last).max())))  # distinct points in float32 far out too
     guard = last + np.arange(4, dtype=np.float32)[:, None] * np.float32([step, 0.0, 0.0])
-    return Groom(np.concatenate([control.points, guard]), np.concatenate([control.diameters, np.full(4, GUARD_SIZE, np.float32)]),
-                 np.append(control.offsets, control.offsets[-1] + 4))
+    return groom_from_counts(np.concatenate([control.points, guard]), np.concatenate([control.diameters, np.full(4, GUARD_SIZE, np.float32)]),
+                             np.append(np.diff(control.offsets), 4))
 
 
 def rgb_spectrum(value) -> dict:

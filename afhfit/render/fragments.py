@@ -502,7 +502,8 @@ def composite(cell: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarr
     # the wig's interior pixels 2.9% transparent (alpha 0.971, where Mitsuba's rays meet hair always).
     starts = _run_starts(cell)
     total = _sum_runs(weight, starts)
-    covered = np.bitwise_count(np.bitwise_or.reduceat(mask, starts)) == MASK_SIDE**2 if len(starts) else total > 0
+    union = np.bitwise_or.reduceat(mask, starts) if len(starts) else mask[:0]
+    covered = np.bitwise_count(union) == MASK_SIDE**2
     return weight / _per_entry(np.where(covered, np.maximum(total, 1e-30), np.maximum(total, 1.0)), starts, len(cell))
 
 
