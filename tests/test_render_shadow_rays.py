@@ -87,6 +87,21 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     np.testing.assert_array_equal(result[:, 0], lit)
 
 
+def test_only_the_parts_asked_for_are_cast():
+    """lit_across_width(..., parts) casts the parts asked for, as the whole cast finds them, and
+    reads the others unlit (prepare.py asks for the parts the camera sees)."""
+    r = 0.5 * DIAMETER
+    x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
+    groom = strands(np.stack([x, x + [0.0, -r, 0.2], x + [0.0, 8 * r, 0.0]]), DIAMETER)
+    point, tangent = np.array([[0.0, 0.0, 0.0], [0.0, 8 * r, 0.0]]), np.array([[1.0, 0.0, 0.0]] * 2)
+    rays = width_rays(groom, point, tangent, np.full(2, DIAMETER), np.array([0, 2]), np.array([[0.0, 0.0, 1.0]] * 2))
+    fibres, light = FibreScene(groom), np.array([0.0, 0.0, -1.0])
+    whole = lit_across_width(fibres, light, rays)
+    parts = np.random.default_rng(1).random(whole.shape) < 0.5
+    np.testing.assert_array_equal(lit_across_width(fibres, light, rays, parts), whole & parts)
+    assert whole[:, 1].all() and not whole[:, 0].all()  # the second fibre lies in no shadow, the first in half
+
+
 def overlapping_pair(height: float) -> tuple[Groom, np.ndarray]:
     """Fibre 0 along x through the origin, fibre 1 parallel to it ``height`` radii above (+z):
     for height < 2 the two cross into each other. Returns the groom and the top of fibre 0's

@@ -119,12 +119,13 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
             fibres = FibreScene(g) if fibres is None else fibres
             if rays is None:
                 rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
+            weighed = seen_share(frags.seen_across).T > 0  # the light on parts the camera does not see weighs 0: not cast
 
             def counts_toward(j):
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
                 grid = built if built is not None else shadow_grid(g, lights[j].direction, settings.shadow_resolution)
                 in_front, behind = look_up_counts(grid, grid.layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_across_width(fibres, lights[j].direction, rays)
+                lit = lit_across_width(fibres, lights[j].direction, rays, weighed)
                 return np.concatenate([np.stack([in_front, behind]), lit])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):

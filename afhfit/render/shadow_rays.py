@@ -229,17 +229,21 @@ def width_rays(groom: Groom, position: np.ndarray, tangent: np.ndarray, diameter
     return WidthRays(origin, np.tile(own_segments(groom, position, strand_id), WIDTH_PARTS))
 
 
-def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: WidthRays) -> np.ndarray:
+def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: WidthRays, parts: np.ndarray | None = None) -> np.ndarray:
     """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
     the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
-    (:func:`lit_directly`).
+    (:func:`lit_directly`); only the ``parts`` (WIDTH_PARTS, F) bool asked for (default all), the
+    others read False.
 
     Why per part: the light a fibre passes on under a light from behind or beside leaves it
     mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
     from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
     has what one, two, four and eight parts measured).
     """
-    return lit_directly(fibres, direction, rays.origin, rays.own_segment).reshape(WIDTH_PARTS, -1)
+    ask = np.ones(len(rays.own_segment), bool) if parts is None else np.asarray(parts, bool).reshape(-1)
+    lit = np.zeros(len(ask), bool)
+    lit[ask] = lit_directly(fibres, direction, rays.origin[ask], rays.own_segment[ask])
+    return lit.reshape(WIDTH_PARTS, -1)
 
 
 def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, rays: WidthRays) -> np.ndarray:
@@ -295,31 +299,36 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     if len(origin) == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
     groom, strand_of_point = fibres.groom, fibres.strand_of_point
-    toward = np.broadcast_to(np.asarray(toward, np.float64), origin.shape)
+    toward = np.asarray(toward, np.float64)
+    along = np.broadcast_to(toward, origin.shape)
     start = origin.astype(np.float64)
     origin = start.copy()
+    own_strand_of = strand_of_point[own_segment]
     axis = groom.points[own_segment + 1].astype(np.float64) - groom.points[own_segment]
-    sine = np.linalg.norm(np.cross(axis, toward), axis=1) / np.maximum(np.linalg.norm(axis, axis=1), 1e-30)
+    sine = np.linalg.norm(np.cross(axis, along), axis=1) / np.maximum(np.linalg.norm(axis, axis=1), 1e-30)
     inside_own = groom.diameters[own_segment] / np.maximum(sine, 1e-12)  # the longest run inside the own fibre
     clear, inside = np.zeros(len(origin), bool), np.zeros(len(origin), bool)
-    open_rays = coherent_order(origin, toward)
+    open_rays = coherent_order(origin, along)
     travelled = np.zeros(len(origin))
     for _ in range(MAX_STEPS):
-        segment, distance = fibres.first_hits(origin[open_rays], toward[open_rays])
+        ray_toward = toward if toward.ndim == 1 else toward[open_rays]  # one direction: not gathered
+        segment, distance = fibres.first_hits(origin[open_rays], ray_toward)
         blocked = segment >= 0
         clear[open_rays[~blocked]] = True
         segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
-        own_strand = blocked & (strand_of_point[segment] == strand_of_point[own_segment[open_rays]])
-        own = own_strand & ((np.abs(segment - own_segment[open_rays]) <= 1)
-                            | (travelled[open_rays] + distance <= inside_own[open_rays]))
-        within = blocked & ~own & inside_fibre(groom, start[open_rays], segment)
+        own = blocked & (strand_of_point[segment] == own_strand_of[open_rays])
+        own[own] = ((np.abs(segment[own] - own_segment[open_rays[own]]) <= 1)
+                    | (travelled[open_rays[own]] + distance[own] <= inside_own[open_rays[own]]))
+        other = np.flatnonzero(blocked & ~own)
+        within = np.zeros(len(open_rays), bool)
+        within[other] = inside_fibre(groom, start[open_rays[other]], segment[other])
         inside[open_rays[within]] = True
         step = (own | within) if step_inside else own
         open_rays, distance = open_rays[step], distance[step]
         if open_rays.size == 0:
             break
         travelled[open_rays] += distance + STEP_OVER
-        origin[open_rays] += (distance + STEP_OVER)[:, None] * toward[open_rays]
+        origin[open_rays] += (distance + STEP_OVER)[:, None] * along[open_rays]
     clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
     return clear, inside
 
