@@ -125,7 +125,14 @@ def sparse_scene(strands: int, diameter: float, size: int):
 
 
 def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int, spp: int) -> tuple[dict, dict]:
-    """Rung 1: Mitsuba renders the sparse groom (max_depth 2 and full depth) beside afhfit's passes."""
+    """Rung 1: Mitsuba renders the sparse groom (max_depth 2 and full depth) beside afhfit's passes.
+
+    Each reference is the mean of two renders of spp / 2 samples with seeds 0 and 1, and half
+    their difference is its noise: ``mitsuba_noise`` holds, per split, the relative difference of
+    the two halves' sums over the hair (divided by 2: the mean's own uncertainty in the ratio) and
+    half their appearance error. At 256 spp the direct references' sums differed by up to 2.5%
+    between seeds under the side lights (their light is in a few bright glints), as much as the
+    targets allow."""
     from afhfit.groom import load_groom
     from afhfit.reference import render_reference
 
@@ -138,8 +145,10 @@ def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int,
     rows, images, mitsuba_s = {}, {}, 0.0
     for light in scene.lights:
         start = time.perf_counter()
-        direct, full = (render_reference(scene, groom, light, bsdf=bsdf, spp=spp, max_depth=depth) for depth in (2, 32))
+        halves = {depth: [render_reference(scene, groom, light, bsdf=bsdf, spp=max(1, spp // 2), max_depth=depth, seed=seed)
+                          for seed in (0, 1)] for depth in (2, 32)}
         mitsuba_s += time.perf_counter() - start
+        direct, full = (0.5 * (halves[depth][0] + halves[depth][1]) for depth in (2, 32))
         ours = passes[light.name]
         mask = (full[..., 3] >= COVERED) & (ours["A"] >= COVERED)
         whole = ours["direct"] + ours["multiple"]
@@ -148,10 +157,17 @@ def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int,
             "whole": compare(whole, full[..., :3], mask),
             "multiple_ratio": compare(ours["multiple"], full[..., :3] - direct[..., :3], mask)["ratio"],
             "mitsuba_multiple_share": float(np.sum((full - direct)[mask, :3]) / max(np.sum(full[mask, :3]), 1e-30)),
+            "mitsuba_noise": {split: half_difference(*halves[depth], mask) for split, depth in (("direct", 2), ("whole", 32))},
         }
         images[light.name] = {"rung1": (direct[..., :3], ours["direct"])}
     info = {"strands": strands, "diameter": diameter, "size": size, "spp": spp, "mitsuba_s": mitsuba_s}
     return {"lights": rows, "render_s": seconds, "groom": info, "preset": preset_values(preset)}, images
+
+
+def half_difference(first: np.ndarray, second: np.ndarray, mask: np.ndarray) -> dict:
+    """The noise of the mean of two independent renders (RGBA), from their difference."""
+    between = compare(second[..., :3], first[..., :3], mask)
+    return {"ratio": abs(between["ratio"] - 1.0) / 2.0, "appearance_rmse": between["appearance_rmse"] / 2.0}
 
 
 def preset_values(preset: Preset) -> dict:
@@ -160,11 +176,14 @@ def preset_values(preset: Preset) -> dict:
 
 def print_set(name: str, result: dict) -> None:
     print(f"\n{name}: afhfit / Mitsuba (research preset at the set's own hair parameters), render {result['render_s']:.1f} s")
-    print(f"{'light':12s} {'direct':>8s} {'app.err':>8s} {'whole':>8s} {'app.err':>8s} {'multiple':>9s}")
+    print(f"{'light':12s} {'direct':>8s} {'app.err':>8s} {'whole':>8s} {'app.err':>8s} {'multiple':>9s}   Mitsuba's noise (direct, whole)")
     for light, row in result["lights"].items():
         d, w = row["direct"], row["whole"]
+        noise = row.get("mitsuba_noise")
+        noted = (f"   +-{noise['direct']['ratio']:.3f} {noise['direct']['appearance_rmse']:.4f}, "
+                 f"+-{noise['whole']['ratio']:.3f} {noise['whole']['appearance_rmse']:.4f}") if noise else ""
         print(f"{light:12s} {d['ratio']:8.3f} {d['appearance_rmse']:8.4f} {w['ratio']:8.3f} "
-              f"{w['appearance_rmse']:8.4f} {row['multiple_ratio']:9.3f}")
+              f"{w['appearance_rmse']:8.4f} {row['multiple_ratio']:9.3f}{noted}")
 
 
 def figure(images: dict, rung: str, path: Path) -> None:
@@ -202,7 +221,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sparse-strands", type=int, default=300, help="rung 1: fibres of the sparse wig")
     parser.add_argument("--sparse-diameter", type=float, default=0.02, help="rung 1: their diameter")
     parser.add_argument("--sparse-size", type=int, default=128, help="rung 1: image size")
-    parser.add_argument("--sparse-spp", type=int, default=256, help="rung 1: Mitsuba samples per pixel")
+    parser.add_argument("--sparse-spp", type=int, default=1024, help="rung 1: Mitsuba samples per pixel (two halves)")
     args = parser.parse_args(argv)
     rungs = {int(r) for r in args.rungs.split(",")}
     RESULTS.mkdir(exist_ok=True)
