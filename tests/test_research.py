@@ -541,3 +541,19 @@ def test_presets_round_trip_and_errors():
         research.params_from_values({"eumelanin": 0.3}, "preset")
     with pytest.raises(InputError, match="'longitudinal_roughness'"):
         research.params_from_values({"longitudinal_roughness": 0.0}, "preset")
+
+
+@pytest.mark.parametrize("parts", [1, 2, 4, 8, 16])
+def test_each_part_of_the_width_weighs_its_width(parts):
+    """node_shares_of_parts: every Gauss-Legendre node's weight is shared out whole, each part of
+    the width gets exactly its width (2 / parts), and a node shares only with the parts its own
+    cell of [-1, 1] (cumulative weights) overlaps, which holds the node."""
+    nodes, weights = np.polynomial.legendre.leggauss(research.H_NODES)
+    shares = research.node_shares_of_parts(weights, parts)
+    np.testing.assert_allclose(shares.sum(axis=0), 1.0, atol=1e-12)
+    np.testing.assert_allclose(shares @ weights, np.full(parts, 2.0 / parts), atol=1e-12)
+    cells = np.concatenate([[-1.0], -1.0 + np.cumsum(weights)])
+    assert np.all((cells[:-1] < nodes) & (nodes < cells[1:]))
+    part_of_node = np.minimum(((nodes + 1.0) * parts / 2.0).astype(int), parts - 1)
+    assert np.all(shares[part_of_node, np.arange(len(nodes))] > 0)  # the node's own part has a share
+    assert np.all((shares > 0).sum(axis=0) <= 2)  # cells are narrower than a part here

@@ -57,8 +57,25 @@ LOBES = ("r", "tt", "trt", "residual")  # p = 0, 1, 2 and the sum over p >= 3: t
 TILT_ROTATION = (-2.0, 1.0, 4.0, 0.0)  # theta_r' = theta_r + k_p alpha (Mitsuba's reframe_with_scales)
 H_NODES = 32  # Gauss-Legendre nodes over the camera's offset h in [-1, 1] (16: up to 15% off Mitsuba at grazing views, 24: 2%, 32: 0.5%)
 _H, _H_WEIGHTS = np.polynomial.legendre.leggauss(H_NODES)
-# node j in part q of the width (WIDTH_PARTS equal parts of [-1, 1]): one-hot (parts, H)
-_PART_OF_NODE = np.eye(WIDTH_PARTS)[:, np.minimum(((_H + 1.0) * WIDTH_PARTS / 2.0).astype(int), WIDTH_PARTS - 1)]
+
+
+def node_shares_of_parts(weights: np.ndarray, parts: int) -> np.ndarray:
+    """(parts, H): the share of each quadrature node's weight that lies in each of ``parts`` equal
+    parts of [-1, 1]. Node j stands for the cell [c_{j-1}, c_j] of [-1, 1], c_j = -1 + w_1 + ... + w_j,
+    which holds it (Stieltjes' separation theorem for Gauss-Legendre nodes); a cell across a part's
+    edge is shared by overlap. So each part weighs exactly its width, and lit everywhere the rule
+    is Gauss-Legendre's."""
+    cells = np.concatenate([[-1.0], -1.0 + np.cumsum(weights)])
+    edges = np.linspace(-1.0, 1.0, parts + 1)
+    overlap = np.clip(np.minimum(cells[None, 1:], edges[1:, None]) - np.maximum(cells[None, :-1], edges[:-1, None]), 0.0, None)
+    return overlap / weights[None, :]
+
+
+# Each node wholly in the part it lies in weighed the eight parts 0.94, 1.20, 0.72, 1.14, 1.14,
+# 0.72, 1.20, 0.94 times their width: a fibre lit on some parts was shaded as if they were up to
+# 28% wider or narrower. (Gauss-Legendre per part instead needs 12 nodes a part, 96 in all, to
+# match Mitsuba as these 32 do: 4 a part gave 0.71-1.20x at rung 0, 8 a part 0.985-1.008x.)
+_PART_OF_NODE = node_shares_of_parts(_H_WEIGHTS, WIDTH_PARTS)
 SQRT_PI_OVER_8 = math.sqrt(math.pi / 8.0)
 RATIO_FLOOR = 1e-18  # of 1 - T f in attenuations (its square stays a normal float32)
 COS_THETA_I_FLOOR = 1e-6  # S = (S cos theta_i) / cos theta_i: finite at exact grazing (float32 cos(pi/2) < 0)
@@ -281,9 +298,10 @@ def azimuthal_factors(params: ResearchParams, crossing: FibreCrossing, phi, visi
 
 
 def visibility_across(geom: ShadingGeometry):
-    """V(h_j) at the quadrature's nodes (..., H): the share of the light reaching the part of the
-    fibre's width each node lies in (``geom.lit_across``; the renderer casts a shadow ray from
-    each part, from where the camera ray meets the fibre, as Mitsuba's path tracer does)."""
+    """V(h_j) at the quadrature's nodes (..., H): the share of the light reaching the parts of the
+    fibre's width each node's cell lies in (``geom.lit_across``, by :func:`node_shares_of_parts`;
+    the renderer casts a shadow ray from each part, from where the camera ray meets the fibre, as
+    Mitsuba's path tracer does)."""
     return jnp.einsum("...q,qh->...h", geom.lit_across, jnp.asarray(_PART_OF_NODE, geom.lit_across.dtype))
 
 
