@@ -176,7 +176,8 @@ def preset_values(preset: Preset) -> dict:
 
 def print_set(name: str, result: dict) -> None:
     print(f"\n{name}: afhfit / Mitsuba (research preset at the set's own hair parameters), render {result['render_s']:.1f} s")
-    print(f"{'light':12s} {'direct':>8s} {'app.err':>8s} {'whole':>8s} {'app.err':>8s} {'multiple':>9s}   Mitsuba's noise (direct, whole)")
+    noise_column = "   Mitsuba's noise (direct, whole)" if any("mitsuba_noise" in row for row in result["lights"].values()) else ""
+    print(f"{'light':12s} {'direct':>8s} {'app.err':>8s} {'whole':>8s} {'app.err':>8s} {'multiple':>9s}{noise_column}")
     for light, row in result["lights"].items():
         d, w = row["direct"], row["whole"]
         noise = row.get("mitsuba_noise")
