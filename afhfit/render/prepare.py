@@ -114,12 +114,13 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
 
         start = time.perf_counter()
         to_camera = direction_to_camera(scene.camera, frags.position)  # omega_r: the rays' origins and the angles
+        share_seen = seen_share(frags.seen_across)  # (F, parts): the light on a part the camera does not see weighs 0
         if missing:
             g = loaded.groom()
             fibres = FibreScene(g) if fibres is None else fibres
             if rays is None:
                 rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
-            weighed = seen_share(frags.seen_across).T > 0  # the light on parts the camera does not see weighs 0: not cast
+            weighed = share_seen.T > 0  # only these parts' light rays are cast
 
             def counts_toward(j):
                 built = grids[j].result() if j in grids and not grids[j].cancelled() else None
@@ -142,7 +143,7 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     to_lights = -np.stack([light.direction for light in lights])
     per_light = np.stack(counts, axis=-1) if counts else np.zeros((LIGHT_ROWS, len(frags.weight), 0))  # (rows, F, L)
     in_front, behind, lit = per_light[0], per_light[1], per_light[2:]
-    lit_across = np.moveaxis(lit, 0, -1) * seen_share(frags.seen_across)[:, None, :]  # (F, L, parts)
+    lit_across = np.moveaxis(lit, 0, -1) * share_seen[:, None, :]  # (F, L, parts)
     geometry = shading_geometry(frags.tangent, to_camera, to_lights, in_front, behind, frags.strand_id, lit_across)
     timings["angles_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
