@@ -226,3 +226,22 @@ def test_own_segments_are_the_nearest_of_the_strand():
     t = np.sum((points - p0) * (p1 - p0), axis=1) / np.sum((p1 - p0) ** 2, axis=1)
     closest = p0 + np.clip(t, 0, 1)[:, None] * (p1 - p0)
     assert np.max(np.linalg.norm(points - closest, axis=1)) < 1e-5  # the points were drawn on their segments
+
+
+def test_casting_beyond_the_own_band_first_gives_the_whole_rays_answer():
+    """lit_directly casts the stretch past the ray's own band first and the stretch before it only
+    where the first is clear; on a dense groom, from points on the side of each fibre facing away
+    from the light (so that the rays cross their own fibre), that is the answer of one cast along
+    the whole ray, and the split cast saves the second cast of most rays."""
+    from afhfit.render.shadow_rays import cast_past_own_fibres, own_band_distance, seen_surface
+
+    groom = wavy_groom(n_strands=300, diameter=0.02)
+    axis_points, tangent, ids = points_on(groom, 2000, np.random.default_rng(5))
+    points = seen_surface(axis_points, tangent, np.full(len(ids), 0.02), np.broadcast_to(LIGHT, axis_points.shape),
+                          np.random.default_rng(6).uniform(-0.9, 0.9))
+    segment = own_segments(groom, points, ids)
+    fibres = FibreScene(groom)
+    whole, _ = cast_past_own_fibres(fibres, points, -LIGHT, segment)
+    assert 0.2 < whole.mean() < 0.8  # both outcomes common
+    np.testing.assert_array_equal(lit_directly(fibres, LIGHT, points, segment), whole)
+    assert np.mean(own_band_distance(groom, points, -LIGHT, segment) > 0) > 0.99  # every ray crossed its own fibre

@@ -52,6 +52,7 @@ from .shadows import light_frame, segment_starts
 STEP_OVER = 1e-6  # world units past a stepped-over hit
 MAX_STEPS = 16  # own-strand hits stepped over per ray (rays still on the own strand then count as lit)
 BACK_OFF = 4.0  # fibre diameters: each ray starts this far behind its origin (FibreScene.first_hits)
+OWN_BAND_MARGIN = 1e-3  # Embree's flat curves place the own band within 1e-4 of the ray's closest approach
 
 # Embree 4's C API (rtcore_*.h): the enum values and the layout of a packet of 16 rays, RTCRayHit16:
 # ray fields org_x, org_y, org_z, tnear, dir_x, dir_y, dir_z, time, tfar, mask, id, flags, then hit
@@ -141,10 +142,10 @@ class FibreScene:
         if getattr(self, "scene", None):
             embree().rtcReleaseScene(self.scene)
 
-    def first_hits(self, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def first_hits(self, origin: np.ndarray, direction: np.ndarray, end: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The first segment (its first point's index, -1 if none) each ray origin + t direction,
-        t in [0, inf), meets, and its t; rays from (N, 3) ``origin`` along the unit ``direction``,
-        (3,) for all or (N, 3).
+        t in [0, end] (default [0, inf)), meets, and its t (``end`` where none); rays from (N, 3)
+        ``origin`` along the unit ``direction``, (3,) for all or (N, 3), ``end`` (N,).
 
         Embree's flat curves are not met within about two radii of a ray's origin (measured: no
         hit from 2 radii, every hit from 3), which would step over fibres touching the start; so
@@ -162,7 +163,11 @@ class FibreScene:
         lanes[:, :n] = direction.T
         rays[:, 4:7] = lanes.reshape(3, packets, LANES).transpose(1, 0, 2)
         rays[:, TNEAR] = self.back_off
-        rays[:, TFAR] = 1e37  # as embreex: no end
+        if end is None:
+            rays[:, TFAR] = 1e37  # as embreex: no end
+        else:
+            lanes[0, :n] = np.minimum(np.asarray(end, np.float64) + self.back_off, 1e37)
+            rays[:, TFAR] = lanes[0].reshape(packets, LANES)
         ids = rays.view(np.uint32)
         ids[:, MASK] = INVALID_ID  # every mask bit: the ray meets every geometry
         ids[:, PRIM_ID:INST_ID + 1] = INVALID_ID
@@ -265,8 +270,37 @@ def lit_directly(fibres: FibreScene, direction: np.ndarray, origin: np.ndarray, 
     seen_surface) toward the light travelling along ``direction`` leaves the groom without
     meeting another fibre; (F,) bool. ``own_segment``: the segment each point lies on
     (own_segments); it and its neighbours on the strand are stepped over (module docstring)."""
-    w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
-    return cast_past_own_fibres(fibres, origin, -w, own_segment)[0]
+    toward = -np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    # A ray into its own fibre meets the own band first (on the wig under the back light, 98% of
+    # the rays), and casting again past it doubled the cost. Whether a ray is clear does not
+    # depend on the order of its hits (each is stepped over or blocks, by its own rule), so the
+    # stretch beyond the own band is cast first, and the stretch before it only for the rays
+    # found clear beyond it.
+    split = own_band_distance(fibres.groom, origin, toward, own_segment)
+    clear = cast_past_own_fibres(fibres, origin, toward, own_segment, start=split)[0]
+    near = np.flatnonzero(clear & (split > 0))
+    clear[near] = cast_past_own_fibres(fibres, origin[near], toward, own_segment[near], end=split[near])[0]
+    return clear
+
+
+def own_band_distance(groom: Groom, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
+    """How far the rays from ``origin`` (N, 3) along the unit ``toward`` (3,) run to where they
+    cross the band of their own fibre (``own_segment``), as Embree's flat curves place it: the
+    ray's closest approach to the fibre's axis, a little beyond it (OWN_BAND_MARGIN) so that the
+    band falls before; 0 for rays that leave the fibre (closest approach behind the origin)."""
+    p0 = groom.points[own_segment]
+    axis = groom.points[own_segment + 1] - p0
+    axis /= np.maximum(np.sqrt(_dot(axis, axis)), 1e-30)[:, None]
+    across = toward[None, :] - (axis @ toward.astype(np.float32))[:, None] * axis  # the ray's direction across the axis
+    offset = origin - p0
+    offset -= _dot(offset, axis)[:, None] * axis
+    closest = -_dot(offset, across) / np.maximum(_dot(across, across), 1e-30)
+    return np.maximum(closest, 0.0).astype(np.float64) * (1.0 + OWN_BAND_MARGIN)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (N, 3) arrays (einsum: numpy's sum over a short axis is slow)."""
+    return np.einsum("ij,ij->i", a, b)
 
 
 def seen_directly(fibres: FibreScene, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
@@ -287,8 +321,10 @@ def seen_directly(fibres: FibreScene, camera_origin: np.ndarray, origin: np.ndar
 
 
 def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray,
-                         step_inside: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                         step_inside: bool = True, start: np.ndarray | None = None,
+                         end: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) through ``fibres``,
+    over the stretch [start, end] of each ((N,) distances, default [0, inf)),
     stepping over the fibres they start in: their own segment and the two beside it on the
     strand, any part of the own strand met before the ray can have left the own fibre (within
     d / sin(angle to the fibre) of the start: a ray nearly along a fibre runs inside it for that
@@ -301,27 +337,28 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     groom, strand_of_point = fibres.groom, fibres.strand_of_point
     toward = np.asarray(toward, np.float64)
     along = np.broadcast_to(toward, origin.shape)
-    start = origin.astype(np.float64)
-    origin = start.copy()
+    first = origin.astype(np.float64)
+    travelled = np.zeros(len(origin)) if start is None else np.asarray(start, np.float64).copy()
+    origin = first + travelled[:, None] * along
+    end = None if end is None else np.asarray(end, np.float64)
     own_strand_of = strand_of_point[own_segment]
-    axis = groom.points[own_segment + 1].astype(np.float64) - groom.points[own_segment]
-    sine = np.linalg.norm(np.cross(axis, along), axis=1) / np.maximum(np.linalg.norm(axis, axis=1), 1e-30)
-    inside_own = groom.diameters[own_segment] / np.maximum(sine, 1e-12)  # the longest run inside the own fibre
     clear, inside = np.zeros(len(origin), bool), np.zeros(len(origin), bool)
     open_rays = coherent_order(origin, along)
-    travelled = np.zeros(len(origin))
     for _ in range(MAX_STEPS):
         ray_toward = toward if toward.ndim == 1 else toward[open_rays]  # one direction: not gathered
-        segment, distance = fibres.first_hits(origin[open_rays], ray_toward)
+        left = None if end is None else end[open_rays] - travelled[open_rays]
+        segment, distance = fibres.first_hits(origin[open_rays], ray_toward, left)
         blocked = segment >= 0
         clear[open_rays[~blocked]] = True
         segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
         own = blocked & (strand_of_point[segment] == own_strand_of[open_rays])
-        own[own] = ((np.abs(segment[own] - own_segment[open_rays[own]]) <= 1)
-                    | (travelled[open_rays[own]] + distance[own] <= inside_own[open_rays[own]]))
+        own[own] = np.abs(segment[own] - own_segment[open_rays[own]]) <= 1
+        farther = np.flatnonzero(blocked & ~own & (strand_of_point[segment] == own_strand_of[open_rays]))
+        rays_on = open_rays[farther]
+        own[farther] = travelled[rays_on] + distance[farther] <= run_inside(groom, own_segment[rays_on], along[rays_on])
         other = np.flatnonzero(blocked & ~own)
         within = np.zeros(len(open_rays), bool)
-        within[other] = inside_fibre(groom, start[open_rays[other]], segment[other])
+        within[other] = inside_fibre(groom, first[open_rays[other]], segment[other])
         inside[open_rays[within]] = True
         step = (own | within) if step_inside else own
         open_rays, distance = open_rays[step], distance[step]
@@ -331,6 +368,14 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
         origin[open_rays] += (distance + STEP_OVER)[:, None] * along[open_rays]
     clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
     return clear, inside
+
+
+def run_inside(groom: Groom, segment: np.ndarray, along: np.ndarray) -> np.ndarray:
+    """The longest run of a ray along the unit ``along`` (N, 3) inside the fibre of ``segment``
+    (N,): d / sin(angle between them) (a ray nearly along a fibre runs inside it for long)."""
+    axis = groom.points[segment + 1].astype(np.float64) - groom.points[segment]
+    sine = np.linalg.norm(np.cross(axis, along), axis=1) / np.maximum(np.linalg.norm(axis, axis=1), 1e-30)
+    return groom.diameters[segment] / np.maximum(sine, 1e-12)
 
 
 def nearest_on_axis(groom: Groom, point: np.ndarray, segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
