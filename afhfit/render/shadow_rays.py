@@ -351,9 +351,9 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
         blocked = segment >= 0
         clear[open_rays[~blocked]] = True
         segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
-        own = blocked & (strand_of_point[segment] == own_strand_of[open_rays])
-        own[own] = np.abs(segment[own] - own_segment[open_rays[own]]) <= 1
-        farther = np.flatnonzero(blocked & ~own & (strand_of_point[segment] == own_strand_of[open_rays]))
+        same_strand = blocked & (strand_of_point[segment] == own_strand_of[open_rays])
+        own = same_strand & (np.abs(segment - own_segment[open_rays]) <= 1)
+        farther = np.flatnonzero(same_strand & ~own)  # rare: the test of the run inside comes after
         rays_on = open_rays[farther]
         own[farther] = travelled[rays_on] + distance[farther] <= run_inside(groom, own_segment[rays_on], along[rays_on])
         other = np.flatnonzero(blocked & ~own)
