@@ -231,14 +231,14 @@ def test_own_segments_are_the_nearest_of_the_strand():
 def test_casting_beyond_the_own_band_first_gives_the_whole_rays_answer():
     """lit_directly casts the stretch past the ray's own band first and the stretch before it only
     where the first is clear; on a dense groom, from points on the side of each fibre facing away
-    from the light (so that the rays cross their own fibre), that is the answer of one cast along
-    the whole ray, and the split cast saves the second cast of most rays."""
+    from the light (so that every ray crosses its own band: the case the split is for), that is
+    the answer of one cast along the whole ray."""
     from afhfit.render.shadow_rays import cast_past_own_fibres, own_band_distance, seen_surface
 
     groom = wavy_groom(n_strands=300, diameter=0.02)
     axis_points, tangent, ids = points_on(groom, 2000, np.random.default_rng(5))
-    points = seen_surface(axis_points, tangent, np.full(len(ids), 0.02), np.broadcast_to(LIGHT, axis_points.shape),
-                          np.random.default_rng(6).uniform(-0.9, 0.9))
+    away_from_light = np.broadcast_to(LIGHT, axis_points.shape)
+    points = seen_surface(axis_points, tangent, np.full(len(ids), 0.02), away_from_light, h=0.3)
     segment = own_segments(groom, points, ids)
     fibres = FibreScene(groom)
     whole, _ = cast_past_own_fibres(fibres, points, -LIGHT, segment)
