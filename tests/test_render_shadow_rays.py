@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, seen_directly, width_rays
+from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, ray_starts, seen_directly, width_rays
 from afhfit.render.shadows import segment_starts
 from afhfit.shading.base import WIDTH_PARTS
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
@@ -28,7 +28,7 @@ def crossing_pair(offset: float) -> tuple[Groom, np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("offset, lit", [(0.0, False), (0.8, False), (1.2, True), (-1.2, True), (3.0, True)])
 def test_a_fibre_in_front_blocks_the_light_within_its_radius(offset, lit):
     groom, point = crossing_pair(offset)
-    result = lit_directly(FibreScene(groom), LIGHT, point, own_segments(groom, point, np.zeros(1, np.int64)))
+    result = lit_directly(FibreScene(groom), LIGHT, ray_starts(groom, point, own_segments(groom, point, np.zeros(1, np.int64))))
     assert bool(result[0]) == lit
 
 
@@ -46,7 +46,7 @@ def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
     bent = s * direction + 0.05 * s**2 * np.cross(direction, across)  # gently curved
     groom = strands(bent[None], DIAMETER)
     points, _, ids = points_on(groom, 50, np.random.default_rng(0))
-    assert lit_directly(FibreScene(groom), LIGHT, points, own_segments(groom, points, ids)).all()
+    assert lit_directly(FibreScene(groom), LIGHT, ray_starts(groom, points, own_segments(groom, points, ids))).all()
 
 
 def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
@@ -117,7 +117,7 @@ def test_a_fibre_the_ray_starts_inside_does_not_block_it(height, lit):
     above, its axis ahead of or behind the point) is not met from inside, as Mitsuba's round
     fibres are not; one whose body lies wholly above the point (2.5) blocks the ray."""
     groom, point = overlapping_pair(height)
-    result = lit_directly(FibreScene(groom), np.array([0.0, 0.0, -1.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
+    result = lit_directly(FibreScene(groom), np.array([0.0, 0.0, -1.0]), ray_starts(groom, point, own_segments(groom, point, np.zeros(1, np.int64))))
     assert bool(result[0]) == lit
 
 
@@ -158,7 +158,7 @@ def test_agrees_with_mitsubas_intersector(tmp_path):
     groom = wavy_groom(n_strands=400, diameter=0.02)
     rng = np.random.default_rng(1)
     points, _, ids = points_on(groom, 1500, rng)
-    ours = lit_directly(FibreScene(groom), LIGHT, points, own_segments(groom, points, ids))
+    ours = lit_directly(FibreScene(groom), LIGHT, ray_starts(groom, points, own_segments(groom, points, ids)))
     # the polyline itself, as the bands are (reference.mitsuba.curve_file is a B-spline's control points)
     write_mitsuba_curves(groom, tmp_path / "fibres.txt")
     scene = mi.load_dict({"type": "scene", "hair": {"type": "linearcurve", "filename": str(tmp_path / "fibres.txt")}})
@@ -214,7 +214,7 @@ def test_a_strand_shadows_its_own_far_part():
     groom = strands(np.concatenate([near, far])[None], DIAMETER)
     point = 0.1 * across[None]
     segment = own_segments(groom, point, np.zeros(1, np.int64))
-    assert not lit_directly(FibreScene(groom), LIGHT, point, segment)[0]
+    assert not lit_directly(FibreScene(groom), LIGHT, ray_starts(groom, point, segment))[0]
 
 
 def test_own_segments_are_the_nearest_of_the_strand():
@@ -243,5 +243,6 @@ def test_casting_beyond_the_own_band_first_gives_the_whole_rays_answer():
     fibres = FibreScene(groom)
     whole, _ = cast_past_own_fibres(fibres, points, -LIGHT, segment)
     assert 0.2 < whole.mean() < 0.8  # both outcomes common
-    np.testing.assert_array_equal(lit_directly(fibres, LIGHT, points, segment), whole)
-    assert np.mean(own_band_distance(groom, points, -LIGHT, segment) > 0) > 0.99  # every ray crossed its own fibre
+    starts = ray_starts(groom, points, segment)
+    np.testing.assert_array_equal(lit_directly(fibres, LIGHT, starts), whole)
+    assert np.mean(own_band_distance(starts, -LIGHT) > 0) > 0.99  # every ray crossed its own fibre

@@ -40,7 +40,7 @@ import ctypes
 import ctypes.util
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -215,26 +215,43 @@ def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray
 
 
 @dataclass(frozen=True)
-class WidthRays:
-    """Where the rays of F fragments start: the middle of each of the WIDTH_PARTS equal parts of
-    each fibre's width as the camera sees it, from h = -1 to 1 (:func:`seen_surface`), part-major:
-    ``origin`` (WIDTH_PARTS * F, 3) float32 and ``own_segment`` (WIDTH_PARTS * F,), the segment
-    each lies on (:func:`own_segments`). They depend on the camera alone: one set serves the
-    camera's rays and every light's."""
+class RayStarts:
+    """N points on fibres that rays start from: ``origin`` (N, 3) float32, ``own_segment`` (N,),
+    the segment each lies on (:func:`own_segments`), and what every light's rays need of it
+    (:func:`own_band_distance`): ``own_axis`` (N, 3), its unit axis, and ``from_axis`` (N, 3), the
+    origin's offset across that axis. Built by :func:`ray_starts`, once for all lights."""
 
     origin: np.ndarray
     own_segment: np.ndarray
+    own_axis: np.ndarray
+    from_axis: np.ndarray
+
+    def take(self, which) -> RayStarts:
+        return RayStarts(*(getattr(self, f.name)[which] for f in fields(self)))
+
+
+def ray_starts(groom: Groom, origin: np.ndarray, own_segment: np.ndarray) -> RayStarts:
+    """The :class:`RayStarts` of points ``origin`` (N, 3) on the segments ``own_segment`` (N,)."""
+    p0 = groom.points[own_segment]
+    axis = groom.points[own_segment + 1] - p0
+    axis /= np.maximum(np.sqrt(_dot(axis, axis)), 1e-30)[:, None]
+    offset = origin - p0
+    offset -= _dot(offset, axis)[:, None] * axis
+    return RayStarts(origin, own_segment, axis, offset)
 
 
 def width_rays(groom: Groom, position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray,
-               strand_id: np.ndarray, to_camera: np.ndarray) -> WidthRays:
-    """The :class:`WidthRays` of fragments at ``position`` on the strands ``strand_id``."""
+               strand_id: np.ndarray, to_camera: np.ndarray) -> RayStarts:
+    """Where the rays of F fragments at ``position`` on the strands ``strand_id`` start: the
+    middle of each of the WIDTH_PARTS equal parts of each fibre's width as the camera sees it,
+    from h = -1 to 1 (:func:`seen_surface`), part-major (WIDTH_PARTS * F rays). They depend on
+    the camera alone: one set serves the camera's rays and every light's."""
     middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
     origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
-    return WidthRays(origin, np.tile(own_segments(groom, position, strand_id), WIDTH_PARTS))
+    return ray_starts(groom, origin, np.tile(own_segments(groom, position, strand_id), WIDTH_PARTS))
 
 
-def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: WidthRays, parts: np.ndarray | None = None) -> np.ndarray:
+def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: RayStarts, parts: np.ndarray | None = None) -> np.ndarray:
     """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
     the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
     (:func:`lit_directly`); only the ``parts`` (WIDTH_PARTS, F) bool asked for (default all), the
@@ -247,11 +264,11 @@ def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: WidthRays,
     """
     ask = np.ones(len(rays.own_segment), bool) if parts is None else np.asarray(parts, bool).reshape(-1)
     lit = np.zeros(len(ask), bool)
-    lit[ask] = lit_directly(fibres, direction, rays.origin[ask], rays.own_segment[ask])
+    lit[ask] = lit_directly(fibres, direction, rays.take(ask))
     return lit.reshape(WIDTH_PARTS, -1)
 
 
-def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, rays: WidthRays) -> np.ndarray:
+def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, rays: RayStarts) -> np.ndarray:
     """Whether the camera sees each of the WIDTH_PARTS parts of each fibre's width: (WIDTH_PARTS,
     F) bool, by a ray from the middle of each part to the camera (:func:`seen_directly`).
 
@@ -265,36 +282,33 @@ def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, rays: Width
     return seen_directly(fibres, camera_origin, rays.origin, rays.own_segment).reshape(WIDTH_PARTS, -1)
 
 
-def lit_directly(fibres: FibreScene, direction: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
-    """Whether the ray from each point ``origin`` of a fibre (the one its camera ray meets:
+def lit_directly(fibres: FibreScene, direction: np.ndarray, starts: RayStarts) -> np.ndarray:
+    """Whether the ray from each point of a fibre in ``starts`` (the one its camera ray meets:
     seen_surface) toward the light travelling along ``direction`` leaves the groom without
-    meeting another fibre; (F,) bool. ``own_segment``: the segment each point lies on
-    (own_segments); it and its neighbours on the strand are stepped over (module docstring)."""
+    meeting another fibre; (N,) bool. Its own segment and the neighbours on the strand are
+    stepped over (module docstring)."""
+    origin, own_segment = starts.origin, starts.own_segment
     toward = -np.asarray(direction, np.float64) / np.linalg.norm(direction)
     # A ray into its own fibre meets the own band first (on the wig under the back light, 98% of
     # the rays), and casting again past it doubled the cost. Whether a ray is clear does not
     # depend on the order of its hits (each is stepped over or blocks, by its own rule), so the
     # stretch beyond the own band is cast first, and the stretch before it only for the rays
     # found clear beyond it.
-    split = own_band_distance(fibres.groom, origin, toward, own_segment)
+    split = own_band_distance(starts, toward)
     clear = cast_past_own_fibres(fibres, origin, toward, own_segment, start=split)[0]
     near = np.flatnonzero(clear & (split > 0))
     clear[near] = cast_past_own_fibres(fibres, origin[near], toward, own_segment[near], end=split[near])[0]
     return clear
 
 
-def own_band_distance(groom: Groom, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
-    """How far the rays from ``origin`` (N, 3) along the unit ``toward`` (3,) run to where they
-    cross the band of their own fibre (``own_segment``), as Embree's flat curves place it: the
-    ray's closest approach to the fibre's axis, a little beyond it (OWN_BAND_MARGIN) so that the
-    band falls before; 0 for rays that leave the fibre (closest approach behind the origin)."""
-    p0 = groom.points[own_segment]
-    axis = groom.points[own_segment + 1] - p0
-    axis /= np.maximum(np.sqrt(_dot(axis, axis)), 1e-30)[:, None]
+def own_band_distance(starts: RayStarts, toward: np.ndarray) -> np.ndarray:
+    """How far the rays from ``starts`` along the unit ``toward`` (3,) run to where they cross
+    the band of their own fibre, as Embree's flat curves place it: the ray's closest approach to
+    the fibre's axis, a little beyond it (OWN_BAND_MARGIN) so that the band falls before; 0 for
+    rays that leave the fibre (closest approach behind the origin)."""
+    axis = starts.own_axis
     across = toward[None, :] - (axis @ toward.astype(np.float32))[:, None] * axis  # the ray's direction across the axis
-    offset = origin - p0
-    offset -= _dot(offset, axis)[:, None] * axis
-    closest = -_dot(offset, across) / np.maximum(_dot(across, across), 1e-30)
+    closest = -_dot(starts.from_axis, across) / np.maximum(_dot(across, across), 1e-30)
     return np.maximum(closest, 0.0).astype(np.float64) * (1.0 + OWN_BAND_MARGIN)
 
 
@@ -306,7 +320,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def seen_directly(fibres: FibreScene, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
     """Whether the camera at ``camera_origin`` sees each point ``origin`` of a fibre: the ray to
     the camera leaves the groom without meeting another fibre, and the point lies inside no other
-    fibre; (F,) bool, ``own_segment`` as in :func:`lit_directly`.
+    fibre; (F,) bool, ``own_segment`` the segment each point lies on (:func:`own_segments`).
 
     Mitsuba's camera rays stop at the wall of a fibre crossing into this one, so a point inside
     fibre B is hidden. It is found by the ray that meets B first: the one toward the camera or
