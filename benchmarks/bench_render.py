@@ -117,7 +117,7 @@ def measure(groom, size: int, n_lights: int) -> dict:
     return {
         "size": size, "lights": n_lights,
         "fragments": stats["fragments"], "fragments_per_covered_pixel": stats["fragments_per_covered_pixel"],
-        "dropped_weight_fraction": stats["dropped_weight_fraction"], "culled_weight_bound": stats["culled_weight_bound"],
+        "dropped_weight_fraction": stats["dropped_weight_fraction"], "camera_rays": stats["camera_rays"],
         "precompute_s": precompute, "fragments_s": stats["fragments_s"],
         "shadows_s": stats["shadows_s"],
         "render_s": render_s, "compile_s": compile_s, "render_afc_s": afc_s,

@@ -1,4 +1,4 @@
-"""Shared test helpers: a small hand-built prepared scene, independent of the rasteriser.
+"""Shared test helpers: a small hand-built prepared scene, independent of the camera rays.
 
 :func:`synthetic_prepared` fills an ``afhfit.render.PreparedScene`` with random but plausible
 values: a disc of hair pixels with two fragments each, a spread of fibre inclinations, azimuths,

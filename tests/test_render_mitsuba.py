@@ -12,7 +12,7 @@ pytest.importorskip("mitsuba")
 from afhfit.groom.strands import Groom  # noqa: E402
 from afhfit.reference import BLOND_HAIR, render_reference  # noqa: E402
 from afhfit.render.camera import project  # noqa: E402
-from afhfit.render.fragments import rasterise  # noqa: E402
+from afhfit.render.fragments import visible_fragments  # noqa: E402
 from afhfit.scene import scene_from_dict  # noqa: E402
 
 FIBRES = [  # (start, end, diameter)
@@ -42,7 +42,7 @@ def make_groom() -> Groom:
 @pytest.fixture(scope="module")
 def alphas():
     scene, groom = make_scene(), make_groom()
-    ours = rasterise(scene.camera, groom, antialias=4, min_weight=1e-4).alpha
+    ours = visible_fragments(scene.camera, groom, antialias=4, min_weight=1e-4).alpha
     theirs = render_reference(scene, groom, scene.lights[0], bsdf=BLOND_HAIR, spp=1024, max_depth=2,
                               variant="scalar_rgb")[:, :, 3]
     return scene, ours, theirs

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, ray_starts, seen_directly, width_rays
+from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, ray_starts, width_rays
 from afhfit.render.shadows import segment_starts
 from afhfit.shading.base import WIDTH_PARTS
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
@@ -47,24 +47,6 @@ def test_a_lone_fibre_never_shadows_itself(degrees_from_light):
     groom = strands(bent[None], DIAMETER)
     points, _, ids = points_on(groom, 50, np.random.default_rng(0))
     assert lit_directly(FibreScene(groom), LIGHT, ray_starts(groom, points, own_segments(groom, points, ids))).all()
-
-
-def test_a_fibre_covering_half_the_width_hides_that_half_from_the_camera():
-    """As below, with the camera at (0, 0, 10) and a fibre 0.2 in front of fibre 0 covering its
-    y < 0 half, the h > 0 one: the rays to the camera see the other half only; the parts' shares
-    of the seen width (prepare.seen_share) then put it all on the seen half."""
-    from afhfit.render.prepare import seen_share
-    from afhfit.render.shadow_rays import seen_across_width
-
-    r = 0.5 * DIAMETER
-    x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
-    groom = strands(np.stack([x, x + [0.0, -r, 0.2]]), DIAMETER)
-    point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
-    rays = width_rays(groom, point, tangent, np.array([DIAMETER]), np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]))
-    seen = seen_across_width(FibreScene(groom), np.array([0.0, 0.0, 10.0]), rays)
-    np.testing.assert_array_equal(seen[:, 0], halves(True, False))
-    np.testing.assert_array_equal(seen_share(seen), [halves(2.0, 0.0)])
-    np.testing.assert_array_equal(seen_share(np.zeros((WIDTH_PARTS, 2), bool)), np.ones((2, WIDTH_PARTS)))  # none seen: alike
 
 
 def halves(h_below_0, h_above_0) -> list:
@@ -121,18 +103,8 @@ def test_a_fibre_the_ray_starts_inside_does_not_block_it(height, lit):
     assert bool(result[0]) == lit
 
 
-@pytest.mark.parametrize("height, seen", [(1.5, False), (0.5, False), (2.5, False), (-1.5, True)])
-def test_the_camera_sees_no_surface_inside_another_fibre(height, seen):
-    """The camera far above (+z): the top of fibre 0 is hidden by a fibre containing it, whether
-    that fibre's axis lies between it and the camera (1.5) or behind it (0.5), as by one
-    wholly above (2.5); a fibre below (-1.5) hides nothing."""
-    groom, point = overlapping_pair(height)
-    result = seen_directly(FibreScene(groom), np.array([0.0, 0.0, 10.0]), point, own_segments(groom, point, np.zeros(1, np.int64)))
-    assert bool(result[0]) == seen
-
-
 def test_a_fibre_around_the_ray_start_is_not_met_in_mitsuba_either(tmp_path):
-    """The premise of the two tests above, in Mitsuba's own intersector: a ray that starts inside
+    """The premise of the test above, in Mitsuba's own intersector: a ray that starts inside
     a round fibre and leaves it meets nothing; one that starts outside and passes through it
     meets it."""
     mi = pytest.importorskip("mitsuba")
@@ -241,7 +213,7 @@ def test_casting_beyond_the_own_band_first_gives_the_whole_rays_answer():
     points = seen_surface(axis_points, tangent, np.full(len(ids), 0.02), away_from_light, h=0.3)
     segment = own_segments(groom, points, ids)
     fibres = FibreScene(groom)
-    whole, _ = cast_past_own_fibres(fibres, points, -LIGHT, segment)
+    whole = cast_past_own_fibres(fibres, points, -LIGHT, segment)
     assert 0.2 < whole.mean() < 0.8  # both outcomes common
     starts = ray_starts(groom, points, segment)
     np.testing.assert_array_equal(lit_directly(fibres, LIGHT, starts), whole)

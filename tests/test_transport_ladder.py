@@ -101,7 +101,7 @@ def test_rung1_multiple_scattering_as_much_as_the_path_tracer_s(sparse, light):
 
 def test_rung2_direct_light_from_the_camera_s_side(dense):
     """Measured 1.00. With the light's ray per part of the width but the parts weighed alike,
-    0.91: the fibres that cover a part from the camera shadow it too (shadow_rays.seen_across_width)."""
+    0.91: the fibres that cover a part from the camera shadow it too (Fragments.seen_across)."""
     assert 0.95 < dense["front"]["direct"] < 1.05, dense["front"]
 
 

@@ -56,6 +56,14 @@ def project(camera: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     return x, y, z
 
 
+def ray_directions(camera: Camera, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Unit world directions (N, 3) of the camera rays through film positions ``x``, ``y``
+    (pixels): the inverse of :func:`project`, l / z = (W/2 - x) / f, u / z = (H/2 - y) / f."""
+    f = focal_length(camera)
+    local = np.stack([(camera.width / 2.0 - x) / f, (camera.height / 2.0 - y) / f, np.ones(len(x))], axis=1)
+    return _unit(local @ camera_frame(camera))
+
+
 def direction_to_camera(camera: Camera, points: np.ndarray) -> np.ndarray:
     """Unit vectors (..., 3) from each point toward the camera origin (omega_r of the shading)."""
     return _unit(np.asarray(camera.origin, np.float64) - np.asarray(points, np.float64))

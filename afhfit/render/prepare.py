@@ -1,6 +1,6 @@
 """Everything about a scene that does not depend on the shading controls, computed once and cached.
 
-prepare_scene: groom -> fragments (visibility and coverage, fragments.py) -> per light the fibres
+prepare_scene: groom -> fragments (camera rays: visibility and coverage, fragments.py) -> per light the fibres
 between each fragment and the light, behind it, and which parts of its width the light reaches
 (shadow_rays.py, shadows.py) -> shading angles (geometry.py), placed on the
 local JAX devices with the fragment axis sharded. The fragments and each light's hair counts are
@@ -37,9 +37,9 @@ from . import shadow_rays as shadow_rays_module
 from . import shadows as shadows_module
 from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
-from .fragments import Fragments, rasterise
+from .fragments import Fragments, visible_fragments
 from .geometry import shading_geometry
-from .shadow_rays import FibreScene, lit_across_width, seen_across_width, width_rays
+from .shadow_rays import FibreScene, lit_across_width, width_rays
 from .shadows import look_up_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -67,7 +67,7 @@ class PreparedScene(eqx.Module):
 
     @property
     def stats(self) -> dict:
-        """Fragment counts, dropped weight, timings (see fragments.rasterise and prepare_scene)."""
+        """Fragment counts, camera rays, dropped weight, timings (see fragments.visible_fragments and prepare_scene)."""
         return dict(self.stats_items)
 
 
@@ -88,28 +88,27 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     counts = [cache.load_counts(k) if cache else None for k in light_keys]
     missing = [j for j, count in enumerate(counts) if count is None]
 
-    # numpy and Embree release the GIL, so work in threads shares the cores: the shadow grids,
-    # which need only the groom, are built while the visibility is computed
+    # numpy and Embree release the GIL, so work in threads shares the cores: the lights' fibre
+    # structure and shadow grids, which need only the groom, are built while the visibility is
+    # computed
     cores = os.cpu_count() or 1
     pool, beside = ThreadPoolExecutor(cores), ThreadPoolExecutor(max(1, cores - 1))
-    fibres = None  # the groom's ray-tracing structure, built once for the camera's rays and the lights'
     try:
         start = time.perf_counter()
         frags = cache.load_fragments(key) if cache else None
-        grids, rays = {}, None  # rays: where the fragments' rays start, for the camera's and the lights'
+        grids, fibres = {}, None  # fibres: the groom's flat curves for the lights' rays (shadow_rays.py)
+        if missing:
+            g = loaded.groom()
+            fibres = beside.submit(FibreScene, g)
+            grids = {j: beside.submit(shadow_grid, g, lights[j].direction, settings.shadow_resolution) for j in missing}
         if frags is None:
             g = loaded.groom()
-            grids = {j: beside.submit(shadow_grid, g, lights[j].direction, settings.shadow_resolution) for j in missing}
             with progress(f"visibility of {g.n_strands} strands at {scene.camera.width}x{scene.camera.height}", is_big(g)):
-                fibres = FibreScene(g)
-                frags = rasterise(scene.camera, g, settings.antialias, settings.min_weight)
-                rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id,
-                                  direction_to_camera(scene.camera, frags.position))
-                frags = dataclasses.replace(frags, seen_across=seen_across_width(fibres, scene.camera.origin, rays))
-            for grid in grids.values():  # not started yet: built below on every core
-                grid.cancel()
+                frags = visible_fragments(scene.camera, g, settings.antialias, settings.min_weight)
             if cache:
                 cache.save_fragments(key, frags)
+        for grid in grids.values():  # not started yet: built below on every core
+            grid.cancel()
         timings["fragments_s"] = time.perf_counter() - start
 
         start = time.perf_counter()
@@ -117,14 +116,12 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         share_seen = seen_share(frags.seen_across)  # (F, parts): the light on a part the camera does not see weighs 0
         if missing:
             g = loaded.groom()
-            fibres = FibreScene(g) if fibres is None else fibres
-            if rays is None:
-                rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
+            rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
             weighed = share_seen.T > 0  # only these parts' light rays are cast
+            fibres = fibres.result()
 
             def counts_toward(j):
-                built = grids[j].result() if j in grids and not grids[j].cancelled() else None
-                grid = built if built is not None else shadow_grid(g, lights[j].direction, settings.shadow_resolution)
+                grid = shadow_grid(g, lights[j].direction, settings.shadow_resolution) if grids[j].cancelled() else grids[j].result()
                 in_front, behind = look_up_counts(grid, grid.layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
                 lit = lit_across_width(fibres, lights[j].direction, rays, weighed)
                 return np.concatenate([np.stack([in_front, behind]), lit])  # LIGHT_ROWS
@@ -150,10 +147,10 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
 
 
 def seen_share(seen_across: np.ndarray) -> np.ndarray:
-    """(F, WIDTH_PARTS): each part's share of the width the camera sees, times WIDTH_PARTS (1 on
-    every part where the rays see none: the fragment's weight says the camera sees some of it,
-    the rays cannot say which). ShadingGeometry.lit_across is the light reaching each part times
-    this, so that the shaders average over the parts the camera sees."""
+    """(F, WIDTH_PARTS): each part's share of the width the camera sees (Fragments.seen_across),
+    times WIDTH_PARTS (1 on every part of a fragment that holds none). ShadingGeometry.lit_across
+    is the light reaching each part times this, so that the shaders average over the parts the
+    camera sees."""
     seen = seen_across.T.astype(np.float32)
     total = seen.sum(axis=1, keepdims=True)
     return np.where(total > 0, WIDTH_PARTS * seen / np.maximum(total, 1.0), 1.0).astype(np.float32)

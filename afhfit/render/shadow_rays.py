@@ -11,8 +11,8 @@ The rays are Embree's, from the library the ``embreex`` wheel ships, called thro
 (:class:`FibreScene`; embreex's own classes take triangle meshes only, and copy the arrays into
 Embree one Python indexing at a time). Seen along a ray, a round fibre of diameter d is a band of
 width d across its projected axis, whatever its orientation: Embree's flat linear curves are that
-band, facing each ray, so one structure over the whole groom serves the camera's rays and every
-light's. Triangle ribbons laid across one light's direction, built per light and culled to the
+band, facing each ray, so one structure over the whole groom serves every light's rays (the
+camera's meet round tubes: fragments.py). Triangle ribbons laid across one light's direction, built per light and culled to the
 fibres in front of the fragments, cost 2-3 s a light to lay out and build; the curves' structure
 takes 1.5 s for all, and a ray about 1.3 us, 1.5x less. They also agree better with the path
 tracer: Mitsuba's own intersector (``linearcurve``), cast from the same points of the 100k wig
@@ -28,8 +28,8 @@ as any fibre does: under a light from above and behind, along the hanging strand
 the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's rays light 2.4%.
 
 Fibres of a groom cross into each other, and a round fibre is not met from inside either: a ray
-steps over every fibre whose body contains its start, and the camera sees no surface inside
-another fibre (:func:`cast_past_own_fibres`, :func:`seen_directly`). In the 100k wig's clumps 19%
+steps over every fibre whose body contains its start (:func:`cast_past_own_fibres`; the camera's
+rays meet the round tubes, fragments.py). In the 100k wig's clumps 19%
 of the shadow rays under the back light met, inside their own fibre, another fibre crossing into
 it; stepping over those that contain the start brought the direct light of every light of both
 bundled wigs nearer Mitsuba's (blond back 0.915x -> 0.933x, brown front_left 0.939x -> 0.968x)."""
@@ -58,7 +58,7 @@ OWN_BAND_MARGIN = 1e-3  # Embree's flat curves place the own band within 1e-4 of
 # ray fields org_x, org_y, org_z, tnear, dir_x, dir_y, dir_z, time, tfar, mask, id, flags, then hit
 # fields Ng_x, Ng_y, Ng_z, u, v, primID, geomID, instID (and instPrimID in builds with instance
 # arrays: room is left for it), 16 lanes each, 64-byte aligned.
-GEOMETRY_FLAT_LINEAR_CURVE, BUFFER_INDEX, BUFFER_VERTEX = 17, 0, 1
+GEOMETRY_ROUND_LINEAR_CURVE, GEOMETRY_FLAT_LINEAR_CURVE, BUFFER_INDEX, BUFFER_VERTEX = 16, 17, 0, 1
 FORMAT_UINT, FORMAT_FLOAT4 = 0x5001, 0x9004
 SCENE_FLAG_ROBUST = 1 << 2  # as embreex sets it
 INVALID_ID = 0xFFFFFFFF
@@ -110,11 +110,16 @@ def embree_device() -> int:
 
 
 class FibreScene:
-    """The groom's fibres as an Embree scene of flat linear curves (one per segment, the radius
+    """The groom's fibres as an Embree scene of linear curves (one per segment, the radius
     interpolated along it), on buffers shared with Embree, not copied (kept here for the scene's
-    life); ``groom`` is the groom it holds."""
+    life); ``groom`` is the groom it holds.
 
-    def __init__(self, groom: Groom):
+    Flat curves (bands facing each ray) for the shadow rays, which start on a fibre and step over
+    their own band (module docstring); ``round_tubes`` for the camera's rays (fragments.py), which
+    must meet the surface Mitsuba's camera rays meet where fibres cross into each other: round
+    tubes with spheres at the joints and ends."""
+
+    def __init__(self, groom: Groom, round_tubes: bool = False):
         lib, device = embree(), embree_device()
         self.groom = groom
         self.segment = segment_starts(groom)  # Embree's primitive k: the segment from point segment[k]
@@ -128,7 +133,7 @@ class FibreScene:
         self.scene = lib.rtcNewScene(device)
         lib.rtcSetSceneFlags(self.scene, SCENE_FLAG_ROBUST)
         if len(self._indices):
-            geometry = lib.rtcNewGeometry(device, GEOMETRY_FLAT_LINEAR_CURVE)
+            geometry = lib.rtcNewGeometry(device, GEOMETRY_ROUND_LINEAR_CURVE if round_tubes else GEOMETRY_FLAT_LINEAR_CURVE)
             lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_VERTEX, 0, FORMAT_FLOAT4, self._vertices.ctypes.data, 0, 16, groom.n_points)
             lib.rtcSetSharedGeometryBuffer(geometry, BUFFER_INDEX, 0, FORMAT_UINT, self._indices.ctypes.data, 0, 4, len(self._indices))
             lib.rtcCommitGeometry(geometry)
@@ -268,20 +273,6 @@ def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: RayStarts,
     return lit.reshape(WIDTH_PARTS, -1)
 
 
-def seen_across_width(fibres: FibreScene, camera_origin: np.ndarray, rays: RayStarts) -> np.ndarray:
-    """Whether the camera sees each of the WIDTH_PARTS parts of each fibre's width: (WIDTH_PARTS,
-    F) bool, by a ray from the middle of each part to the camera (:func:`seen_directly`).
-
-    A fragment's weight is the share of its fibre the fibres in front leave uncovered
-    (fragments.py), but which part of the width they cover matters: under a light beside the
-    camera the fibres that cover a part also shadow it, so the parts the camera sees are lit
-    more than the width on average (under ``front``, weighing every part alike put the direct
-    light at 0.96x Mitsuba's on the blond 100k wig and 0.91x on the brown, the parts seen 0.98x
-    and 0.97x).
-    """
-    return seen_directly(fibres, camera_origin, rays.origin, rays.own_segment).reshape(WIDTH_PARTS, -1)
-
-
 def lit_directly(fibres: FibreScene, direction: np.ndarray, starts: RayStarts) -> np.ndarray:
     """Whether the ray from each point of a fibre in ``starts`` (the one its camera ray meets:
     seen_surface) toward the light travelling along ``direction`` leaves the groom without
@@ -295,9 +286,9 @@ def lit_directly(fibres: FibreScene, direction: np.ndarray, starts: RayStarts) -
     # stretch beyond the own band is cast first, and the stretch before it only for the rays
     # found clear beyond it.
     split = own_band_distance(starts, toward)
-    clear = cast_past_own_fibres(fibres, origin, toward, own_segment, start=split)[0]
+    clear = cast_past_own_fibres(fibres, origin, toward, own_segment, start=split)
     near = np.flatnonzero(clear & (split > 0))
-    clear[near] = cast_past_own_fibres(fibres, origin[near], toward, own_segment[near], end=split[near])[0]
+    clear[near] = cast_past_own_fibres(fibres, origin[near], toward, own_segment[near], end=split[near])
     return clear
 
 
@@ -317,37 +308,17 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", a, b)
 
 
-def seen_directly(fibres: FibreScene, camera_origin: np.ndarray, origin: np.ndarray, own_segment: np.ndarray) -> np.ndarray:
-    """Whether the camera at ``camera_origin`` sees each point ``origin`` of a fibre: the ray to
-    the camera leaves the groom without meeting another fibre, and the point lies inside no other
-    fibre; (F,) bool, ``own_segment`` the segment each point lies on (:func:`own_segments`).
-
-    Mitsuba's camera rays stop at the wall of a fibre crossing into this one, so a point inside
-    fibre B is hidden. It is found by the ray that meets B first: the one toward the camera or
-    the one away from it, whichever side of B's band the point lies.
-    """
-    toward = np.asarray(camera_origin, np.float64)[None, :] - origin.astype(np.float64)
-    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
-    seen, _ = cast_past_own_fibres(fibres, origin, toward, own_segment, step_inside=False)
-    ask = np.flatnonzero(seen)  # the others are hidden whatever lies behind them
-    seen[ask] = ~cast_past_own_fibres(fibres, origin[ask], -toward[ask], own_segment[ask], step_inside=False)[1]
-    return seen
-
-
 def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray,
-                         step_inside: bool = True, start: np.ndarray | None = None,
-                         end: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) through ``fibres``,
-    over the stretch [start, end] of each ((N,) distances, default [0, inf)),
-    stepping over the fibres they start in: their own segment and the two beside it on the
-    strand, any part of the own strand met before the ray can have left the own fibre (within
-    d / sin(angle to the fibre) of the start: a ray nearly along a fibre runs inside it for that
-    long), and, with ``step_inside``, any fibre whose round body contains the origin (Mitsuba's
-    round fibres are not met from inside). Returns (clear: the ray met nothing else, inside: it
-    met a fibre containing the origin, and stepped over it with ``step_inside``, else stopped
-    there), (N,) bool each."""
+                         start: np.ndarray | None = None, end: np.ndarray | None = None) -> np.ndarray:
+    """Whether rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) pass
+    through ``fibres`` without meeting another fibre over the stretch [start, end] of each ((N,)
+    distances, default [0, inf)); (N,) bool. They step over the fibres they start in: their own
+    segment and the two beside it on the strand, any part of the own strand met before the ray
+    can have left the own fibre (within d / sin(angle to the fibre) of the start: a ray nearly
+    along a fibre runs inside it for that long), and any fibre whose round body contains the
+    origin (Mitsuba's round fibres are not met from inside)."""
     if len(origin) == 0:
-        return np.zeros(0, bool), np.zeros(0, bool)
+        return np.zeros(0, bool)
     groom, strand_of_point = fibres.groom, fibres.strand_of_point
     toward = np.asarray(toward, np.float64)
     along = np.broadcast_to(toward, origin.shape)
@@ -356,7 +327,7 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     origin = first + travelled[:, None] * along
     end = None if end is None else np.asarray(end, np.float64)
     own_strand_of = strand_of_point[own_segment]
-    clear, inside = np.zeros(len(origin), bool), np.zeros(len(origin), bool)
+    clear = np.zeros(len(origin), bool)
     open_rays = coherent_order(origin, along)
     for _ in range(MAX_STEPS):
         ray_toward = toward if toward.ndim == 1 else toward[open_rays]  # one direction: not gathered
@@ -373,15 +344,14 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
         other = np.flatnonzero(blocked & ~own)
         within = np.zeros(len(open_rays), bool)
         within[other] = inside_fibre(groom, first[open_rays[other]], segment[other])
-        inside[open_rays[within]] = True
-        step = (own | within) if step_inside else own
+        step = own | within
         open_rays, distance = open_rays[step], distance[step]
         if open_rays.size == 0:
             break
         travelled[open_rays] += distance + STEP_OVER
         origin[open_rays] += (distance + STEP_OVER)[:, None] * along[open_rays]
     clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
-    return clear, inside
+    return clear
 
 
 def run_inside(groom: Groom, segment: np.ndarray, along: np.ndarray) -> np.ndarray:
