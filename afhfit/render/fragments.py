@@ -51,9 +51,8 @@ from .camera import NEAR_CLIP, focal_length, project, ray_directions
 from .shadow_rays import FibreScene, nearest_on_axis
 
 SAMPLES_PER_ANTIALIAS = 8  # camera rays per pixel and axis at antialias 1
-TILE = 8  # pixels a side: rays are cast only in tiles a fibre may cover; a row of tiles is cast
-          # and merged together, on one thread
-SEED = 20101  # of the jitter; with the band's first row, one generator per band
+TILE = 8  # pixels a side: rays go only to tiles a fibre may cover; a row of tiles is one thread's task
+SEED = 20101  # of the jitter; with the first pixel of a row of tiles, one generator per row
 
 
 @dataclass(frozen=True)
@@ -71,10 +70,8 @@ class Fragments:
     seen_across: np.ndarray  # (WIDTH_PARTS, F) float32, the share of the seen width in each part (sum 1)
 
 
-def visible_fragments(camera: Camera, groom: Groom, antialias: int, min_weight: float,
-                      fibres: FibreScene | None = None) -> Fragments:
-    """The weighted fragments of ``groom`` seen by ``camera`` (module docstring); ``fibres``:
-    the groom as round curves (``FibreScene(groom, round_tubes=True)``), if already built.
+def visible_fragments(camera: Camera, groom: Groom, antialias: int, min_weight: float) -> Fragments:
+    """The weighted fragments of ``groom`` seen by ``camera`` (module docstring).
 
     The stats: ``camera_rays``; ``fragments`` kept; ``dropped_fragments`` (lighter than
     ``min_weight``) with their total ``dropped_weight`` (pixels) and ``dropped_weight_fraction``
@@ -82,7 +79,7 @@ def visible_fragments(camera: Camera, groom: Groom, antialias: int, min_weight: 
     """
     if not 1 <= antialias <= 8:
         raise InputError(f"antialias must be in 1..8, got {antialias}")
-    fibres = FibreScene(groom, round_tubes=True) if fibres is None else fibres
+    fibres = FibreScene(groom, round_tubes=True)
     per_axis = SAMPLES_PER_ANTIALIAS * antialias
     tiles = hair_tiles(camera, groom)
     pixels = [tile_pixels(camera, row, tiles[row]) for row in range(len(tiles))]
@@ -90,7 +87,7 @@ def visible_fragments(camera: Camera, groom: Groom, antialias: int, min_weight: 
         merged = list(pool.map(lambda band: band_fragments(camera, fibres, band, per_axis), pixels))
     hits = {key: np.concatenate([band[key] for band in merged]) for key in merged[0]}
     alpha = np.zeros(camera.height * camera.width, np.float32)
-    np.add.at(alpha, np.concatenate(pixels), hits.pop("covered"))
+    alpha[np.concatenate(pixels)] = hits.pop("covered")
     alpha = alpha.reshape(camera.height, camera.width)
     light = hits["weight"] < min_weight
     dropped = float(hits["weight"][light].sum(dtype=np.float64))
