@@ -21,18 +21,18 @@ dropped and accounted for in the stats.
 Why rays and not a rasteriser. The code before 2026-12-21 rasterised each segment as the ribbon
 of its silhouette with exact areas, composited a pixel's fibres front to back with 8 x 8 coverage
 masks (an A-buffer), and sent one ray from the middle of each part of the width to the camera to
-say which parts are seen. Against Mitsuba's direct light on the 100k-strand wig (rung 2), with the
-fragments and shadow rays otherwise the same: the back light read 0.930 (blond) / 0.945 (brown)
-and back_left 0.972 / 0.963, where these camera rays give 0.970 / 0.962 and 0.999 / 0.993, every
-light of both sets within [0.96, 1.03]. Most of it (back 0.941 -> 0.970) is which part of the
-width is seen: a binary test at each part's middle weighs the parts unlike the share of the part
-the camera sees. The rest is the round surfaces: fibres of a clump cross into each other, and a
-flat ribbon (or an axis depth) sees the wrong one there (Embree's flat curves as camera rays put
-right and top_back at 1.048 / 1.043). Finer masks (16 x 16 a pixel) left back at 0.931. The
-rays are also cheaper: 16.7M of them at 256 x 256 (16 x 16 a pixel) cost about 7 s on two
-cores, against 16 s for the rasteriser and its part rays. At 8 x 8 a pixel the back light's
-direct ratio moved by 2% from one seed to the next (it lights 2% of the visible hair, through
-gaps); at 16 x 16 it is within 1%.
+say which parts are seen. Against Mitsuba's direct light on the 100k-strand wig (rung 2), the
+shadow rays otherwise the same: the back light read 0.930 (blond) / 0.945 (brown) and back_left
+0.972 / 0.963, where these camera rays give 0.958 / 0.954 and 1.002 / 0.995, every light of both
+sets within [0.95, 1.03]. In a trial with the rays' fragments, most of it (back 0.941 -> 0.970)
+was which part of the width is seen: a binary test at each part's middle does not weigh a part
+by the share of it the camera sees. The rest is the round surfaces: fibres of a clump cross into
+each other, and a flat band at the axis sees the wrong one there (Embree's flat curves as camera
+rays put right and top_back at 1.048 / 1.043). Finer masks (16 x 16 a pixel) left back at 0.931.
+The rays cost what the rasteriser and its part rays did (the cold precompute of the wig 0.975x):
+7.7M of them (16 x 16 a pixel in the 46% of the tiles a fibre reaches) in 8.5 s on two cores. At
+8 x 8 a pixel the back light's direct ratio moved by 2% from one jitter seed to the next (it lights
+2% of the visible hair, through gaps); at 16 x 16 by about 1%.
 """
 
 from __future__ import annotations
