@@ -153,7 +153,7 @@ def seen_share(seen_across: np.ndarray) -> np.ndarray:
     camera sees."""
     seen = seen_across.T.astype(np.float32)
     total = seen.sum(axis=1, keepdims=True)
-    return np.where(total > 0, WIDTH_PARTS * seen / np.maximum(total, 1.0), 1.0).astype(np.float32)
+    return np.where(total > 0, WIDTH_PARTS * seen / np.where(total > 0, total, 1.0), 1.0).astype(np.float32)
 
 
 def select_lights(scene: Scene, light_names) -> tuple[Light, ...]:

@@ -12,12 +12,12 @@ The rays are Embree's, from the library the ``embreex`` wheel ships, called thro
 Embree one Python indexing at a time). Seen along a ray, a round fibre of diameter d is a band of
 width d across its projected axis, whatever its orientation: Embree's flat linear curves are that
 band, facing each ray, so one structure over the whole groom serves every light's rays (the
-camera's meet round tubes: fragments.py). Triangle ribbons laid across one light's direction, built per light and culled to the
-fibres in front of the fragments, cost 2-3 s a light to lay out and build; the curves' structure
-takes 1.5 s for all, and a ray about 1.3 us, 1.5x less. They also agree better with the path
-tracer: Mitsuba's own intersector (``linearcurve``), cast from the same points of the 100k wig
-toward the front light, disagrees with the curves on 0.03% of the visible weight, with the
-ribbons on 0.34%.
+camera's meet round tubes: fragments.py). Triangle ribbons laid across one light's direction,
+built per light and culled to the fibres in front of the fragments, cost 2-3 s a light to lay
+out and build; the curves' structure takes 1.5 s for all, and a ray about 1.3 us, 1.5x less.
+They also agree better with the path tracer: Mitsuba's own intersector (``linearcurve``), cast
+from the same points of the 100k wig toward the front light, disagrees with the curves on 0.03%
+of the visible weight, with the ribbons on 0.34%.
 
 The fragment's own fibre is not in the way of its own light: Mitsuba's round curves report no hit
 from inside a fibre, and the light that crosses the own fibre is the fibre scattering function's
@@ -29,9 +29,8 @@ the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's r
 
 Fibres of a groom cross into each other, and a round fibre is not met from inside either: a ray
 steps over every fibre whose body contains its start (:func:`cast_past_own_fibres`; the camera's
-rays meet the round tubes, fragments.py). In the 100k wig's clumps 19%
-of the shadow rays under the back light met, inside their own fibre, another fibre crossing into
-it; stepping over those that contain the start brought the direct light of every light of both
+rays meet the round tubes, fragments.py). In the 100k wig's clumps 19% of the shadow rays under
+the back light met, inside their own fibre, another fibre crossing into it; stepping over those that contain the start brought the direct light of every light of both
 bundled wigs nearer Mitsuba's (blond back 0.915x -> 0.933x, brown front_left 0.939x -> 0.968x)."""
 
 from __future__ import annotations
