@@ -24,9 +24,10 @@ masks (an A-buffer), and sent one ray from the middle of each part of the width 
 say which parts are seen. Against Mitsuba's direct light on the 100k-strand wig (rung 2), the
 shadow rays otherwise the same: the back light read 0.930 (blond) / 0.945 (brown) and back_left
 0.972 / 0.963, where these camera rays give 0.958 / 0.954 and 1.002 / 0.995, every light of both
-sets within [0.95, 1.03]. In a trial with the rays' fragments, most of it (back 0.941 -> 0.970)
-was which part of the width is seen: a binary test at each part's middle does not weigh a part
-by the share of it the camera sees. The rest is the round surfaces: fibres of a clump cross into
+sets within [0.95, 1.03] with this SEED (over three seeds the back light read 0.943-0.970). In a
+trial with the rays' fragments, most of it (back 0.941 -> 0.970) was which part of the width is
+seen: a binary test at each part's middle does not weigh a part by the share of it the camera
+sees. The rest is the round surfaces: fibres of a clump cross into
 each other, and a flat band at the axis sees the wrong one there (Embree's flat curves as camera
 rays put right and top_back at 1.048 / 1.043). Finer masks (16 x 16 a pixel) left back at 0.931.
 The rays cost what the rasteriser and its part rays did (the cold precompute of the wig 0.975x):
