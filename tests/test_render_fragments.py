@@ -223,8 +223,7 @@ def test_rays_are_cast_only_in_tiles_a_fibre_may_cover():
     groom = fibres((np.array([-0.5, 0.1, 0.0]), np.array([0.5, 0.4, 0.0])), (np.array([0.2, -0.6, 0.5]), np.array([0.3, -0.1, -0.5])), diameter=0.05)
     tiles = hair_tiles(cam, groom)
     assert 0 < tiles.mean() < 0.5
-    every_pixel = np.repeat(np.repeat(np.ones_like(tiles), TILE, axis=0), TILE, axis=1)[: cam.height, : cam.width]
     frags = visible_fragments(cam, groom, 1, 1e-6)
     covered_tiles = np.add.reduceat(np.add.reduceat(frags.alpha, np.arange(0, cam.height, TILE), axis=0), np.arange(0, cam.width, TILE), axis=1) > 0
-    assert every_pixel.all() and np.all(tiles[covered_tiles])
+    assert covered_tiles.any() and np.all(tiles[covered_tiles])
     assert frags.stats["camera_rays"] == tiles.sum() * TILE * TILE * 64

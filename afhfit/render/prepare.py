@@ -96,10 +96,10 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     try:
         start = time.perf_counter()
         frags = cache.load_fragments(key) if cache else None
-        grids, fibres = {}, None  # fibres: the groom's flat curves for the lights' rays (shadow_rays.py)
+        grids, flat_curves = {}, None  # the groom's flat curves for the lights' rays (shadow_rays.py), being built
         if missing:
             g = loaded.groom()
-            fibres = beside.submit(FibreScene, g)
+            flat_curves = beside.submit(FibreScene, g)
             grids = {j: beside.submit(shadow_grid, g, lights[j].direction, settings.shadow_resolution) for j in missing}
         if frags is None:
             g = loaded.groom()
@@ -118,7 +118,7 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
             g = loaded.groom()
             rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
             weighed = share_seen.T > 0  # only these parts' light rays are cast
-            fibres = fibres.result()
+            fibres = flat_curves.result()
 
             def counts_toward(j):
                 grid = shadow_grid(g, lights[j].direction, settings.shadow_resolution) if grids[j].cancelled() else grids[j].result()

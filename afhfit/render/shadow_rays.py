@@ -30,8 +30,9 @@ the whole own strand lit 9.2% of the visible weight of the wig where Mitsuba's r
 Fibres of a groom cross into each other, and a round fibre is not met from inside either: a ray
 steps over every fibre whose body contains its start (:func:`cast_past_own_fibres`; the camera's
 rays meet the round tubes, fragments.py). In the 100k wig's clumps 19% of the shadow rays under
-the back light met, inside their own fibre, another fibre crossing into it; stepping over those that contain the start brought the direct light of every light of both
-bundled wigs nearer Mitsuba's (blond back 0.915x -> 0.933x, brown front_left 0.939x -> 0.968x)."""
+the back light met, inside their own fibre, another fibre crossing into it; stepping over those
+that contain the start brought the direct light of every light of both bundled wigs nearer
+Mitsuba's (blond back 0.915x -> 0.933x, brown front_left 0.939x -> 0.968x)."""
 
 from __future__ import annotations
 
@@ -249,7 +250,7 @@ def width_rays(groom: Groom, position: np.ndarray, tangent: np.ndarray, diameter
     """Where the rays of F fragments at ``position`` on the strands ``strand_id`` start: the
     middle of each of the WIDTH_PARTS equal parts of each fibre's width as the camera sees it,
     from h = -1 to 1 (:func:`seen_surface`), part-major (WIDTH_PARTS * F rays). They depend on
-    the camera alone: one set serves the camera's rays and every light's."""
+    the camera alone: one set serves every light's rays."""
     middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
     origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
     return ray_starts(groom, origin, np.tile(own_segments(groom, position, strand_id), WIDTH_PARTS))
