@@ -61,7 +61,7 @@ class GroomSettings:
 class RenderSettings:
     """``[render]``: visibility and shadowing settings; none of them depends on the shading controls."""
 
-    antialias: int = 2  # camera rays per pixel: (8 antialias)^2, stratified (render/fragments.py)
+    antialias: int = 2  # camera rays per pixel: (6 antialias)^2, stratified (render/fragments.py)
     min_weight: float = 1e-3  # fragments whose compositing weight is below this are dropped
     shadow_resolution: int = 256  # light-space grid cells per axis for hair counts
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)

@@ -6,7 +6,7 @@ import pytest
 
 from afhfit.groom.strands import Groom
 from afhfit.render.camera import focal_length, project, ray_directions
-from afhfit.render.fragments import TILE, hair_tiles, visible_fragments
+from afhfit.render.fragments import SAMPLES_PER_ANTIALIAS, TILE, hair_tiles, visible_fragments
 from afhfit.render.prepare import seen_share
 from afhfit.scene import Camera
 from afhfit.shading.base import WIDTH_PARTS
@@ -173,6 +173,23 @@ def test_fragment_geometry_is_on_the_fibre():
     assert np.all(np.diff(frags.pixel) >= 0)
 
 
+def test_a_fragments_segment_is_the_one_of_its_strand_under_its_position():
+    """On a bent strand of many short segments, each fragment names a segment of its own strand
+    whose axis passes through its position (the shadow rays start from it and step over it)."""
+    s = np.linspace(0.0, 1.0, 41)[:, None]
+    bent = np.hstack([s - 0.5, 0.4 * (s - 0.5) ** 2, 0.3 * s - 0.15]).astype(np.float32)  # 40 segments
+    straight = np.array([[-0.5, -0.3, 0.1], [0.5, -0.2, 0.1]], np.float32)
+    groom = Groom(np.vstack([bent, straight]), np.full(43, 0.01, np.float32), np.array([0, 41, 43]))
+    frags = visible_fragments(camera(), groom, 2, min_weight=1e-4)
+    first, last = groom.offsets[frags.strand_id], groom.offsets[frags.strand_id + 1] - 2
+    assert np.all((frags.segment >= first) & (frags.segment <= last))
+    p0, p1 = groom.points[frags.segment].astype(np.float64), groom.points[frags.segment + 1].astype(np.float64)
+    t = np.clip(np.sum((frags.position - p0) * (p1 - p0), axis=1) / np.sum((p1 - p0) ** 2, axis=1), 0.0, 1.0)
+    off_axis = np.linalg.norm(frags.position - (p0 + t[:, None] * (p1 - p0)), axis=1)
+    assert off_axis.max() < 1e-3  # segments are 0.025 long: any other segment but at a joint lies farther
+    assert len(np.unique(frags.segment[frags.strand_id == 0])) > 20  # the bent strand's segments are told apart
+
+
 def test_fibres_behind_an_opaque_one_are_not_seen():
     cam = camera()
     wide = 6.0 * DISTANCE / focal_length(cam)
@@ -204,7 +221,7 @@ def test_a_thick_mat_of_thin_fibres_is_opaque():
 def test_light_fragments_are_dropped_but_stay_in_alpha():
     cam = camera()
     thin = (np.array([-0.5, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]))
-    frags = visible_fragments(cam, fibres(thin, diameter=4e-4), 1, min_weight=0.05)  # covers ~0.01 per pixel
+    frags = visible_fragments(cam, fibres(thin, diameter=4e-4), 1, min_weight=0.1)  # covers ~0.01 per pixel
     assert len(frags.weight) == 0
     assert frags.stats["dropped_fragments"] > 0
     assert frags.stats["dropped_weight_fraction"] == pytest.approx(1.0)
@@ -226,4 +243,4 @@ def test_rays_are_cast_only_in_tiles_a_fibre_may_cover():
     frags = visible_fragments(cam, groom, 1, 1e-6)
     covered_tiles = np.add.reduceat(np.add.reduceat(frags.alpha, np.arange(0, cam.height, TILE), axis=0), np.arange(0, cam.width, TILE), axis=1) > 0
     assert covered_tiles.any() and np.all(tiles[covered_tiles])
-    assert frags.stats["camera_rays"] == tiles.sum() * TILE * TILE * 64
+    assert frags.stats["camera_rays"] == tiles.sum() * TILE * TILE * SAMPLES_PER_ANTIALIAS**2

@@ -4,12 +4,26 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, own_segments, ray_starts, width_rays
+from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, nearest_on_axis, ray_starts, width_rays
 from afhfit.render.shadows import segment_starts
 from afhfit.shading.base import WIDTH_PARTS
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
 
 DIAMETER = 0.01
+
+
+def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> np.ndarray:
+    """The segment of its strand (its first point's index) nearest each point ``position`` (the
+    renderer has it from the camera's rays: Fragments.segment)."""
+    start, end = groom.offsets[strand_id], groom.offsets[strand_id + 1] - 1  # a strand's segments: [start, end)
+    p = position.astype(np.float64)
+    best, nearest = np.full(len(p), np.inf), start.copy()
+    for k in range(int(np.max(end - start))):
+        a = np.minimum(start + k, end - 1)
+        distance = np.sum((nearest_on_axis(groom, p, a)[0] - p) ** 2, axis=1)
+        closer = (distance < best) & (start + k < end)
+        best, nearest = np.where(closer, distance, best), np.where(closer, a, nearest)
+    return nearest
 
 
 def crossing_pair(offset: float) -> tuple[Groom, np.ndarray, np.ndarray]:
@@ -63,7 +77,7 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, aside * r, 0.2]]), DIAMETER)
     point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
-    rays = width_rays(groom, point, tangent, np.array([DIAMETER]), np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]))
+    rays = width_rays(groom, point, tangent, np.array([DIAMETER]), own_segments(groom, point, np.zeros(1, np.int64)), np.array([[0.0, 0.0, 1.0]]))
     result = lit_across_width(FibreScene(groom), np.array([0.0, 0.0, -1.0]), rays)
     assert result.shape == (WIDTH_PARTS, 1)
     np.testing.assert_array_equal(result[:, 0], lit)
@@ -76,11 +90,14 @@ def test_only_the_parts_asked_for_are_cast():
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, -r, 0.2], x + [0.0, 8 * r, 0.0]]), DIAMETER)
     point, tangent = np.array([[0.0, 0.0, 0.0], [0.0, 8 * r, 0.0]]), np.array([[1.0, 0.0, 0.0]] * 2)
-    rays = width_rays(groom, point, tangent, np.full(2, DIAMETER), np.array([0, 2]), np.array([[0.0, 0.0, 1.0]] * 2))
+    segment, to_camera = own_segments(groom, point, np.array([0, 2])), np.array([[0.0, 0.0, 1.0]] * 2)
+    rays = width_rays(groom, point, tangent, np.full(2, DIAMETER), segment, to_camera)
     fibres, light = FibreScene(groom), np.array([0.0, 0.0, -1.0])
     whole = lit_across_width(fibres, light, rays)
     parts = np.random.default_rng(1).random(whole.shape) < 0.5
-    np.testing.assert_array_equal(lit_across_width(fibres, light, rays, parts), whole & parts)
+    asked = width_rays(groom, point, tangent, np.full(2, DIAMETER), segment, to_camera, parts)
+    assert len(asked.origin) == parts.sum()
+    np.testing.assert_array_equal(lit_across_width(fibres, light, asked, parts), whole & parts)
     assert whole[:, 1].all() and not whole[:, 0].all()  # the second fibre lies in no shadow, the first in half
 
 
@@ -187,17 +204,6 @@ def test_a_strand_shadows_its_own_far_part():
     point = 0.1 * across[None]
     segment = own_segments(groom, point, np.zeros(1, np.int64))
     assert not lit_directly(FibreScene(groom), LIGHT, ray_starts(groom, point, segment))[0]
-
-
-def test_own_segments_are_the_nearest_of_the_strand():
-    groom = wavy_groom(n_strands=50)
-    points, _, ids = points_on(groom, 300, np.random.default_rng(4))
-    segment = own_segments(groom, points, ids)
-    assert np.all((segment >= groom.offsets[ids]) & (segment < groom.offsets[ids + 1] - 1))
-    p0, p1 = groom.points[segment], groom.points[segment + 1]
-    t = np.sum((points - p0) * (p1 - p0), axis=1) / np.sum((p1 - p0) ** 2, axis=1)
-    closest = p0 + np.clip(t, 0, 1)[:, None] * (p1 - p0)
-    assert np.max(np.linalg.norm(points - closest, axis=1)) < 1e-5  # the points were drawn on their segments
 
 
 def test_casting_beyond_the_own_band_first_gives_the_whole_rays_answer():

@@ -9,6 +9,7 @@ strand in one pixel into a fragment:
 
     weight      = hits / rays per pixel,
     position    = mean of the hits' nearest points on the axis,
+    segment     = the segment of the hit whose axis point is nearest that mean,
     tangent     = the normalised mean of their segments' unit axes,
     diameter    = the mean of the fibre's diameter there,
     seen_across = the share of the hits whose offset h across the width lies in part k,
@@ -23,17 +24,20 @@ of its silhouette with exact areas, composited a pixel's fibres front to back wi
 masks (an A-buffer), and sent one ray from the middle of each part of the width to the camera to
 say which parts are seen. Against Mitsuba's direct light on the 100k-strand wig (rung 2), the
 shadow rays otherwise the same: the back light read 0.930 (blond) / 0.945 (brown) and back_left
-0.972 / 0.963, where these camera rays give 0.958 / 0.954 and 1.002 / 0.995, every light of both
-sets within [0.95, 1.03] with this SEED (over three seeds the back light read 0.943-0.970). In a
-trial with the rays' fragments, most of it (back 0.941 -> 0.970) was which part of the width is
-seen: a binary test at each part's middle does not weigh a part by the share of it the camera
-sees. The rest is the round surfaces: fibres of a clump cross into
-each other, and a flat band at the axis sees the wrong one there (Embree's flat curves as camera
-rays put right and top_back at 1.048 / 1.043). Finer masks (16 x 16 a pixel) left back at 0.931.
-The rays cost what the rasteriser and its part rays did (the cold precompute of the wig 0.975x):
-7.7M of them (16 x 16 a pixel in the 46% of the tiles a fibre reaches) in 8.5 s on two cores. At
-8 x 8 a pixel the back light's direct ratio moved by 2% from one jitter seed to the next (it lights
-2% of the visible hair, through gaps); at 16 x 16 by about 1%.
+0.972 / 0.963, where camera rays at 16 x 16 a pixel gave 0.958 / 0.954 and 1.002 / 0.995, every
+light of both sets within [0.95, 1.03]. In a trial with the rays' fragments, most of it (back
+0.941 -> 0.970) was which part of the width is seen: a binary test at each part's middle does not
+weigh a part by the share of it the camera sees. The rest is the round surfaces: fibres of a
+clump cross into each other, and a flat band at the axis sees the wrong one there (Embree's flat
+curves as camera rays put right and top_back at 1.048 / 1.043). Finer masks (16 x 16 a pixel)
+left back at 0.931.
+
+How many rays. The back light lights 2% of the visible hair, through gaps, so its direct light
+moves with the jitter seed: at 8 x 8 a pixel by 2% from one seed to the next, at 12 x 12 and
+16 x 16 by about 1% (back over two or three seeds: 12 x 12 0.952-0.965 blond, 0.949-0.964 brown;
+16 x 16 0.945-0.970, 0.943-0.962), the other lights by 0.5% or less either way. 12 x 12 (the
+default antialias 2) costs 4.4M rays on the wig (in the 46% of the tiles a fibre reaches), 16 x 16
+7.7M, 5 s more of the cold precompute on two cores.
 """
 
 from __future__ import annotations
@@ -50,8 +54,9 @@ from ..scene import Camera
 from ..shading.base import WIDTH_PARTS
 from .camera import NEAR_CLIP, focal_length, project, ray_directions
 from .shadow_rays import FibreScene, nearest_on_axis
+from .shadows import segment_starts
 
-SAMPLES_PER_ANTIALIAS = 8  # camera rays per pixel and axis at antialias 1
+SAMPLES_PER_ANTIALIAS = 6  # camera rays per pixel and axis at antialias 1 (module docstring: how many)
 TILE = 8  # pixels a side: rays go only to tiles a fibre may cover; a row of tiles is one thread's task
 SEED = 20101  # of the jitter; with the first pixel of a row of tiles, one generator per row
 
@@ -66,6 +71,7 @@ class Fragments:
     position: np.ndarray  # (F, 3) float32, world, on the fibre axis
     diameter: np.ndarray  # float32, scene units
     strand_id: np.ndarray  # int32
+    segment: np.ndarray  # int32, the segment (its first point's index) nearest position among those the rays met
     alpha: np.ndarray  # (H, W) float32, coverage before dropping light fragments
     stats: dict
     seen_across: np.ndarray  # (WIDTH_PARTS, F) float32, the share of the seen width in each part (sum 1)
@@ -113,9 +119,10 @@ def hair_tiles(camera: Camera, groom: Groom) -> np.ndarray:
     segment's film bounding box widened by its projected radius and a pixel (all tiles where a
     segment reaches behind the camera)."""
     rows, cols = -(-camera.height // TILE), -(-camera.width // TILE)
-    p0, p1, d0, d1, _ = groom.segments()
-    x0, y0, z0 = project(camera, p0)
-    x1, y1, z1 = project(camera, p1)
+    first = segment_starts(groom)
+    x, y, z = project(camera, groom.points)  # each point once, not once for each segment it ends
+    x0, y0, z0, d0 = x[first], y[first], z[first], groom.diameters[first]
+    x1, y1, z1, d1 = x[first + 1], y[first + 1], z[first + 1], groom.diameters[first + 1]
     if np.any(np.minimum(z0, z1) <= NEAR_CLIP):
         return np.ones((rows, cols), bool)
     margin = 0.5 * np.maximum(d0, d1) * focal_length(camera) / np.minimum(z0, z1) + 1.0
@@ -123,13 +130,13 @@ def hair_tiles(camera: Camera, groom: Groom) -> np.ndarray:
     hi_x = np.clip(np.floor((np.maximum(x0, x1) + margin) / TILE), -1, cols - 1).astype(np.int64)
     lo_y = np.clip(np.floor((np.minimum(y0, y1) - margin) / TILE), 0, rows).astype(np.int64)
     hi_y = np.clip(np.floor((np.maximum(y0, y1) + margin) / TILE), -1, rows - 1).astype(np.int64)
-    width, height = np.maximum(hi_x - lo_x + 1, 0), np.maximum(hi_y - lo_y + 1, 0)
-    count = width * height
-    segment = np.repeat(np.arange(len(count)), count)
-    k = np.arange(len(segment)) - np.repeat(np.cumsum(count) - count, count)
-    tiles = np.zeros((rows, cols), bool)
-    tiles[lo_y[segment] + k // width[segment], lo_x[segment] + k % width[segment]] = True
-    return tiles
+    # each box adds 1 to its tiles: +-1 at its corners, summed along both axes (empty boxes add 0)
+    box = (hi_x >= lo_x) & (hi_y >= lo_y)
+    lo_x, hi_x, lo_y, hi_y = lo_x[box], hi_x[box] + 1, lo_y[box], hi_y[box] + 1
+    corners = np.concatenate([lo_y * (cols + 1) + lo_x, hi_y * (cols + 1) + hi_x, lo_y * (cols + 1) + hi_x, hi_y * (cols + 1) + lo_x])
+    signs = np.repeat(np.array([1.0, 1.0, -1.0, -1.0]), len(lo_x))
+    edges = np.bincount(corners, signs, (rows + 1) * (cols + 1)).reshape(rows + 1, cols + 1)
+    return edges.cumsum(axis=0).cumsum(axis=1)[:rows, :cols] > 0.5
 
 
 def tile_pixels(camera: Camera, tile_row: int, tiles: np.ndarray) -> np.ndarray:
@@ -171,6 +178,9 @@ def band_fragments(camera: Camera, fibres: FibreScene, pixels: np.ndarray, per_a
     unique, first, group, count = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
     n = len(unique)
     mean = lambda values: np.stack([np.bincount(group, values[:, k], n) for k in range(values.shape[1])], axis=1) / count[:, None]
+    position = mean(on_axis)
+    # the segment of the hit nearest the mean position: sorted by group, then distance
+    nearest = np.lexsort((np.sum((on_axis - position[group]) ** 2, axis=1), group))[np.cumsum(count) - count]
     tangent = mean(axis)
     length = np.linalg.norm(tangent, axis=1, keepdims=True)
     # a strand folding back inside one pixel: keep a real tangent rather than a near-zero mean
@@ -180,9 +190,10 @@ def band_fragments(camera: Camera, fibres: FibreScene, pixels: np.ndarray, per_a
         "pixel": pixels[unique // groom.n_strands].astype(np.int32),
         "weight": (count / samples).astype(np.float32),
         "tangent": tangent.astype(np.float32),
-        "position": mean(on_axis).astype(np.float32),
+        "position": position.astype(np.float32),
         "diameter": (np.bincount(group, diameter, n) / count).astype(np.float32),
         "strand_id": (unique % groom.n_strands).astype(np.int32),
+        "segment": segment[nearest].astype(np.int32),
         "seen_across": (in_part / count[:, None]).astype(np.float32),  # (n, parts) until merged
         "covered": covered,
     }

@@ -116,8 +116,8 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
         share_seen = seen_share(frags.seen_across)  # (F, parts): the light on a part the camera does not see weighs 0
         if missing:
             g = loaded.groom()
-            rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.strand_id, to_camera)
             weighed = share_seen.T > 0  # only these parts' light rays are cast
+            rays = width_rays(g, frags.position, frags.tangent, frags.diameter, frags.segment, to_camera, weighed)
             fibres = flat_curves.result()
 
             def counts_toward(j):

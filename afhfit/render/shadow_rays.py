@@ -40,7 +40,7 @@ import ctypes
 import ctypes.util
 import functools
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -191,19 +191,6 @@ class FibreScene:
         return segment, rays[:, TFAR].reshape(-1)[:n] - np.float32(self.back_off)
 
 
-def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> np.ndarray:
-    """The segment of its strand (its first point's index) nearest each point ``position``."""
-    start, end = groom.offsets[strand_id], groom.offsets[strand_id + 1] - 1  # a strand's segments: [start, end)
-    p = position.astype(np.float64)
-    best, nearest = np.full(len(p), np.inf), start.copy()
-    for k in range(int(np.max(end - start))):
-        a = np.minimum(start + k, end - 1)
-        distance = np.sum((nearest_on_axis(groom, p, a)[0] - p) ** 2, axis=1)
-        closer = (distance < best) & (start + k < end)
-        best, nearest = np.where(closer, distance, best), np.where(closer, a, nearest)
-    return nearest
-
-
 def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray, to_camera: np.ndarray,
                  h: float = 0.0) -> np.ndarray:
     """The point of each fibre the camera sees at offset ``h`` across its width (the research
@@ -222,7 +209,7 @@ def seen_surface(position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray
 @dataclass(frozen=True)
 class RayStarts:
     """N points on fibres that rays start from: ``origin`` (N, 3) float32, ``own_segment`` (N,),
-    the segment each lies on (:func:`own_segments`), and what every light's rays need of it
+    the segment each lies on (fragments.Fragments.segment), and what every light's rays need of it
     (:func:`own_band_distance`): ``own_axis`` (N, 3), its unit axis, and ``from_axis`` (N, 3), the
     origin's offset across that axis. Built by :func:`ray_starts`, once for all lights."""
 
@@ -230,9 +217,6 @@ class RayStarts:
     own_segment: np.ndarray
     own_axis: np.ndarray
     from_axis: np.ndarray
-
-    def take(self, which) -> RayStarts:
-        return RayStarts(*(getattr(self, f.name)[which] for f in fields(self)))
 
 
 def ray_starts(groom: Groom, origin: np.ndarray, own_segment: np.ndarray) -> RayStarts:
@@ -246,31 +230,32 @@ def ray_starts(groom: Groom, origin: np.ndarray, own_segment: np.ndarray) -> Ray
 
 
 def width_rays(groom: Groom, position: np.ndarray, tangent: np.ndarray, diameter: np.ndarray,
-               strand_id: np.ndarray, to_camera: np.ndarray) -> RayStarts:
-    """Where the rays of F fragments at ``position`` on the strands ``strand_id`` start: the
-    middle of each of the WIDTH_PARTS equal parts of each fibre's width as the camera sees it,
-    from h = -1 to 1 (:func:`seen_surface`), part-major (WIDTH_PARTS * F rays). They depend on
-    the camera alone: one set serves every light's rays."""
+               segment: np.ndarray, to_camera: np.ndarray, parts: np.ndarray | None = None) -> RayStarts:
+    """Where the rays of F fragments at ``position`` on ``segment`` start: the middle of each of
+    the WIDTH_PARTS equal parts of each fibre's width as the camera sees it, from h = -1 to 1
+    (:func:`seen_surface`), for the ``parts`` (WIDTH_PARTS, F) bool asked for (default all), part
+    by part. They depend on the camera alone: one set serves every light's rays."""
+    ask = np.ones((WIDTH_PARTS, len(position)), bool) if parts is None else np.asarray(parts, bool)
     middles = (np.arange(WIDTH_PARTS) + 0.5) * 2.0 / WIDTH_PARTS - 1.0
-    origin = np.concatenate([seen_surface(position, tangent, diameter, to_camera, h) for h in middles])
-    return ray_starts(groom, origin, np.tile(own_segments(groom, position, strand_id), WIDTH_PARTS))
+    origin = np.concatenate([seen_surface(position[k], tangent[k], diameter[k], to_camera[k], h) for h, k in zip(middles, ask)])
+    return ray_starts(groom, origin, np.concatenate([segment[k] for k in ask]))
 
 
 def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: RayStarts, parts: np.ndarray | None = None) -> np.ndarray:
     """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
     the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
-    (:func:`lit_directly`); only the ``parts`` (WIDTH_PARTS, F) bool asked for (default all), the
-    others read False.
+    (:func:`lit_directly`), ``rays`` those of :func:`width_rays` for the same ``parts`` (default
+    all); the parts not asked for read False.
 
     Why per part: the light a fibre passes on under a light from behind or beside leaves it
     mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
     from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
     has what one, two, four and eight parts measured).
     """
-    ask = np.ones(len(rays.own_segment), bool) if parts is None else np.asarray(parts, bool).reshape(-1)
-    lit = np.zeros(len(ask), bool)
-    lit[ask] = lit_directly(fibres, direction, rays.take(ask))
-    return lit.reshape(WIDTH_PARTS, -1)
+    ask = np.ones((WIDTH_PARTS, len(rays.origin) // WIDTH_PARTS), bool) if parts is None else np.asarray(parts, bool)
+    lit = np.zeros(ask.shape, bool)
+    lit[ask] = lit_directly(fibres, direction, rays)
+    return lit
 
 
 def lit_directly(fibres: FibreScene, direction: np.ndarray, starts: RayStarts) -> np.ndarray:
