@@ -27,7 +27,7 @@ from ..io.atomic import atomic_output
 from ..shading.base import WIDTH_PARTS
 from .fragments import Fragments
 
-FORMAT_VERSION = 4  # 1: no metadata; 2: no parts of the width; 3: blocked counts only; bump on a change of layout
+FORMAT_VERSION = 5  # 1: no metadata; 2: no parts of the width; 3: blocked counts only; 4: no fragment segment; bump on a change of layout
 FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "segment", "alpha", "seen_across")
 LIGHT_ROWS = 2 + WIDTH_PARTS  # one light's rows: the grid's counts in front and behind, the light reaching each part
 RESERVED = ("__format__", "__kind__", "__key__", "__checksum__")
