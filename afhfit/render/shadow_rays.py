@@ -295,7 +295,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray,
                          start: np.ndarray | None = None, end: np.ndarray | None = None) -> np.ndarray:
-    """Whether rays from ``origin`` (N, 3) along the unit ``toward`` ((3,) or (N, 3)) pass
+    """Whether rays from ``origin`` (N, 3) along the unit ``toward`` (3,), a light's, pass
     through ``fibres`` without meeting another fibre over the stretch [start, end] of each ((N,)
     distances, default [0, inf)); (N,) bool. They step over the fibres they start in: their own
     segment and the two beside it on the strand, any part of the own strand met before the ray
@@ -313,11 +313,10 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     end = None if end is None else np.asarray(end, np.float64)
     own_strand_of = strand_of_point[own_segment]
     clear = np.zeros(len(origin), bool)
-    open_rays = coherent_order(origin, along)
+    open_rays = coherent_order(origin, toward)
     for _ in range(MAX_STEPS):
-        ray_toward = toward if toward.ndim == 1 else toward[open_rays]  # one direction: not gathered
         left = None if end is None else end[open_rays] - travelled[open_rays]
-        segment, distance = fibres.first_hits(origin[open_rays], ray_toward, left)
+        segment, distance = fibres.first_hits(origin[open_rays], toward, left)
         blocked = segment >= 0
         clear[open_rays[~blocked]] = True
         segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
@@ -366,11 +365,11 @@ def inside_fibre(groom: Groom, point: np.ndarray, segment: np.ndarray) -> np.nda
 
 def coherent_order(origin: np.ndarray, toward: np.ndarray) -> np.ndarray:
     """The rays in Z-order (Morton order, 16 bits a coordinate) of their origins projected across
-    their mean direction, so that the 16 rays of a packet run through the same nodes of the
+    their direction ``toward`` (3,), so that the 16 rays of a packet run through the same nodes of the
     ray-tracing structure. The fragments' own order (by pixel, then depth) spreads a pixel's rays
     along the camera's view across the light: on the 100k wig, casting in this order took 17%
     less time under the front light and 10% less under the back light."""
-    across = light_frame(np.mean(toward, axis=0))[:2]
+    across = light_frame(toward)[:2]
     code = np.zeros(len(origin), np.uint64)
     for axis, shift in zip(across, (0, 1)):
         x = origin @ axis
