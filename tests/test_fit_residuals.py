@@ -63,3 +63,40 @@ def test_residuals_on_the_block_column_match_the_whole_image():
     np.testing.assert_allclose(np.sort(r_column), np.sort(r_whole), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(j_column.T @ j_column, j_whole.T @ j_whole, rtol=1e-4)
     np.testing.assert_allclose(j_column.T @ r_column, j_whole.T @ r_whole, rtol=1e-4, atol=1e-4)
+
+
+def test_a_gauss_newton_step_recovers_a_small_shift_and_splits_over_the_lights():
+    """What benchmarks/bench_fit_bias.py relies on: from the start, dy = -J^+ r finds the controls
+    that rendered the references (to first order), and the residuals against references that
+    differ from the start's render in one light only, on the first references' scale (``space``),
+    are that light's share: the shifts of the lights' pieces add up to the whole's."""
+    prepared = synthetic_prepared(size=32, lights=2)
+    free = frozenset({"r_width", "tt_intensity"})
+    start = afc.params_from_values({}, "test")  # r_width 5 deg, tt_intensity 0.6
+    truth = afc.params_from_values({"r_width": 5.2, "tt_intensity": 0.62}, "test")
+    shader = shader_for("afc", start, free)
+    references = np.asarray(rendering.render_linear(shader, truth, prepared))
+    own = np.asarray(rendering.render_linear(shader, start, prepared))
+    mask = np.repeat((np.asarray(prepared.alpha) > 0.5)[None], 2, 0)
+    par = parametrisation(start, free, shader)
+    functions = residual_functions(shader, par)
+    y, weights = jnp.asarray(par.coordinates(start)), jnp.ones(LEVELS)
+    whole = residual_data(prepared, references, mask, LEVELS, 0.01)
+    residual, jacobian = functions.with_jacobian(y, (whole, weights))
+    to_y = -np.linalg.pinv(np.asarray(jacobian, np.float64))
+    step = to_y @ np.asarray(residual, np.float64)
+    found = np.asarray(par.preset_values(y + step))
+    expected = np.asarray(par.preset_values(jnp.asarray(par.coordinates(truth))))
+    moved = expected - np.asarray(par.preset_values(y))
+    np.testing.assert_allclose(found - expected, 0.0, atol=0.05 * np.abs(moved).max())
+
+    pieces = []
+    for k in range(2):
+        reference = own.copy()
+        reference[k] = references[k]
+        data = residual_data(prepared, reference, mask, LEVELS, 0.01, space=whole.space)
+        pieces.append(to_y @ np.asarray(functions.plain(y, (data, weights)), np.float64))
+    assert np.all(np.abs(pieces[0]) > 1e-3 * np.abs(step)) or np.all(np.abs(pieces[1]) > 1e-3 * np.abs(step))
+    np.testing.assert_allclose(pieces[0] + pieces[1], step, rtol=1e-4, atol=1e-6)
+    own_space = residual_data(prepared, reference, mask, LEVELS, 0.01)  # the last piece on its own scale: not additive
+    assert not np.allclose(own_space.space.mean, whole.space.mean, rtol=1e-4)

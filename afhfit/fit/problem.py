@@ -77,6 +77,7 @@ class Problem:
     unseen: tuple[str, ...]  # free controls frozen because the images do not depend on them
     fit_data: FitData
     tracking: Split | None  # the heldout lights on the fit's pixel blocks: error against time, cheaply
+    column: BlockColumn | None  # the pixel blocks compared (residuals.sample_blocks); None: every pixel
 
     def params(self, y):
         return self.parametrisation.params(jnp.asarray(y))
@@ -127,12 +128,12 @@ def unseen_controls(par: Parametrisation, hessian_diagonal: np.ndarray) -> froze
     return frozenset(unseen)
 
 
-def split_residual_data(split: Split, settings: FitSettings, column: BlockColumn | None = None) -> Residuals:
+def split_residual_data(split: Split, settings: FitSettings, column: BlockColumn | None = None, space=None) -> Residuals:
     """residuals.residual_data of a split's lights: its references, mask, clipped pixels and the
-    camera's map of the render (data.photographed)."""
+    camera's map of the render (data.photographed); ``space`` as there."""
     offset = split.photographed(np.zeros(split.references.shape, np.float32))
     return residual_data(canonical(split.prepared), split.references, split.mask, settings.levels, settings.epsilon,
-                         column, gain=split.gain, offset=offset, clipped=split.clipped_hair)
+                         column, gain=split.gain, offset=offset, clipped=split.clipped_hair, space=space)
 
 
 def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Problem:
@@ -175,6 +176,7 @@ def make_problem(data: FitData, kind: str, start, settings: FitSettings) -> Prob
         unseen=tuple(sorted(unseen, key=list(par.slots).index)),
         fit_data=data,
         tracking=data.heldout if data.heldout is None or column is None else on_blocks(data.heldout, column),
+        column=column,
     )
 
 

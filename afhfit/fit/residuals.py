@@ -253,14 +253,16 @@ def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: 
 
 def residual_data(prepared, references: np.ndarray, mask: np.ndarray, levels: int, epsilon: float,
                   column: BlockColumn | None = None, *, gain: np.ndarray | None = None,
-                  offset: np.ndarray | None = None, clipped: np.ndarray | None = None) -> Residuals:
+                  offset: np.ndarray | None = None, clipped: np.ndarray | None = None,
+                  space: Space | None = None) -> Residuals:
     """Everything the residuals need, computed once per scene: levels 1, 2, 4, ... 2^(levels-1),
     coarsest first. ``references`` (L, H, W, 3) and ``mask`` (L, H, W) are the train lights';
     ``column`` (sample_blocks' blocks) restricts the compared pixels, and the rendered
     fragments, to a set of blocks, rendered as a column of them. A photograph's ``gain`` (3,),
     ``offset`` (L, H, W, 3) and clipped hair pixels ``clipped`` (L, H, W): data.photographed
-    (default: hair over black, nothing clipped)."""
-    space = residual_space(references, mask, epsilon)
+    (default: hair over black, nothing clipped). ``space``: that of other references (default:
+    these ones'), so that residuals against both are on one scale."""
+    space = residual_space(references, mask, epsilon) if space is None else space
     if column is not None:
         prepared = column.scene(prepared)
         references, mask = column.images(references), column.planes(mask)
