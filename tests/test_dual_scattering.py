@@ -11,6 +11,7 @@ from scipy import integrate, special
 from afhfit.io.presets import default_preset
 from afhfit.shading import afc, research
 from afhfit.shading import dual_scattering as ds
+from afhfit.shading.base import geometry
 
 
 @pytest.mark.parametrize("theta_i", [0.0, 0.7, -1.2, 1.5])
@@ -97,6 +98,76 @@ def test_afc_reversal_masses_are_the_diffuse_turning_around_share(width):
         assert ours[k] == pytest.approx(expected, rel=1e-5, abs=1e-9)
 
 
+@pytest.mark.parametrize("width", [0.5, 20.0, 80.0])
+def test_afc_front_spreads_are_the_front_halfs_second_moment(width):
+    """azimuthal_front_spreads = int_{|phi| > pi/2} N'_X (pi - |phi|)^2 dphi (closed form) against
+    quadrature, razor-thin to flat lobes, glints included."""
+    values = {k: v for k, v in default_preset("afc").values.items() if not isinstance(v, dict)}
+    c = afc.params_from_values({**values, "tt_azimuthal_width": width, "glint_width": width, "glint_intensity": 2.0}, "test").single
+    with jax.enable_x64(True):
+        ours = np.asarray(afc.azimuthal_front_spreads(c, frozenset(afc.LOBES + ("glints",))))
+    g, w = float(afc.glint_angle(c.glint_angle_range, 0.5)), math.radians(width)
+    gauss = lambda x: math.exp(-0.5 * (x / w) ** 2)
+    lobes = [lambda phi: math.cos(phi / 2), lambda phi: gauss(math.pi - phi), lambda phi: math.cos(phi / 2) + 2.0 * gauss(g - phi)]
+    for k, lobe in enumerate(lobes):  # both halves of the front: twice the integral over phi in [pi/2, pi]
+        expected = 2 * integrate.quad(lambda phi: lobe(phi) * (math.pi - phi) ** 2, math.pi / 2, math.pi,
+                                      points=[g] if math.pi / 2 < g < math.pi else None, limit=400, epsabs=1e-12)[0]
+        assert ours[k] == pytest.approx(expected, rel=1e-5, abs=1e-9)
+
+
+@pytest.mark.parametrize("s", [0.002, 0.05, 0.3, 2.0, 50.0])
+def test_research_front_spread_is_the_front_halfs_second_moment(s):
+    """azimuthal_front_spread = int_{|phi| > pi/2} N_p (pi - |phi|)^2 dphi against quadrature,
+    razor-thin to flat, for exit azimuths anywhere on the circle and beyond it."""
+    with jax.enable_x64(True):
+        for exit_phi in (-7.0, -3.0, -1.0, 0.0, 0.4, 1.6, 2.5, math.pi, 5.0, 9.0):
+            density = lambda phi: float(research.azimuthal(jnp.float64(phi), exit_phi, s))
+            centre = (exit_phi + math.pi) % (2 * math.pi) - math.pi
+            expected = sum(integrate.quad(lambda phi: density(phi) * (math.pi - abs(phi)) ** 2, a, b,
+                                          points=[x for x in (centre,) if a < x < b] or None, limit=400, epsabs=1e-12)[0]
+                           for a, b in ((-math.pi, -math.pi / 2), (math.pi / 2, math.pi)))
+            ours = float(research.azimuthal_front_spread(jnp.float64(exit_phi), s))
+            assert ours == pytest.approx(expected, abs=2e-5)
+
+
+@pytest.mark.parametrize("azimuthal_roughness", [0.1, 0.3, 0.8])
+def test_research_forward_azimuthal_variance_is_the_fibre_functions(azimuthal_roughness):
+    """The table's azimuthal_f2 (the front spread over a_f) against the variance about phi = pi of
+    the research S, integrated over theta_r, over the front half: the spread of the light a fibre
+    scatters forward, within 5% (the table's energies take A_p at the light's inclination, S at
+    the camera's: lobe_energies)."""
+    p = research.params_from_values({"azimuthal_roughness": azimuthal_roughness}, "test")
+    table = ds.dual_scattering_table(research.lobe_energies(p))
+    phi = np.linspace(math.pi / 2, math.pi, 721)
+    x, w = np.polynomial.legendre.leggauss(96)
+    theta_r = 0.5 * math.pi * x
+    for theta_i in (0.0, 0.5, 1.0):
+        T, P = np.meshgrid(theta_r, phi, indexing="ij")
+        points = geometry(np.full(T.size, theta_i, np.float32), T.ravel().astype(np.float32), P.ravel().astype(np.float32))
+        s = np.asarray(research.ResearchShader.for_params(p).single_scattering(p, points))
+        s = s.reshape(3, *T.shape) * (np.cos(T) * w[:, None])[None]
+        azimuthal = s.sum(axis=1)  # (3, phi)
+        expected = np.trapezoid(azimuthal * (math.pi - phi) ** 2, phi, axis=-1) / np.trapezoid(azimuthal, phi, axis=-1)
+        k = int(np.argmin(np.abs(np.asarray(ds.TABLE_THETA_I) - theta_i)))
+        np.testing.assert_allclose(np.asarray(table.azimuthal_f2)[k], expected, rtol=0.05)
+
+
+def test_turned_variance_is_the_crossings_share_of_the_azimuthal_spread_added_once():
+    """None where the fibres in the way are parallel (Zinke et al.'s premise), sin^2 psi times the
+    table's azimuthal variance as they turn across, added once to the n beta_f^2 of the counts."""
+    table = ds.dual_scattering_table(research.lobe_energies(research.params_from_values({}, "test")))
+    at = ds.lookup(table, jnp.asarray([0.3, -0.8]))
+    np.testing.assert_array_equal(ds.turned_variance(at, 0.0), 0.0 * at.azimuthal_f2)
+    sin2 = jnp.asarray([0.25, 1.0])
+    np.testing.assert_allclose(ds.turned_variance(at, sin2), sin2 * at.azimuthal_f2, rtol=1e-6)
+    assert np.all(np.asarray(at.azimuthal_f2) > 0.1) and np.all(np.asarray(at.azimuthal_f2) < (math.pi / 2) ** 2)
+    count = jnp.asarray([3.0, 40.0])
+    plain = ds.path_to_light(count, 0.0, at.a_f, at.beta_f2)
+    turned = ds.path_to_light(count, 0.0, at.a_f, at.beta_f2, ds.turned_variance(at, sin2))
+    np.testing.assert_allclose(turned.variance - plain.variance, sin2 * at.azimuthal_f2, rtol=1e-5)
+    np.testing.assert_array_equal(turned.scattered, plain.scattered)
+
+
 def test_semi_infinite_reflectance_is_the_layer_recursion_and_its_limits():
     """R against R = r + t^2 R / (1 - r R) iterated; lossless it returns everything, with no
     turning around nothing, and its gradients stay finite at zero absorption."""
@@ -164,7 +235,7 @@ def test_attenuation_behind_from_the_table_is_the_backscattering_attenuation():
         a_f = 1 - absorbed - a_b
         reversal = rng.uniform(0, 1, 6) * (a_f + a_b)
         volume = ds.backscattering_volume(a_f, a_b, reversal, absorbed)
-        at = ds.DualScatteringTable(a_f, a_b, a_f, a_f, a_f, volume)  # only a_b and the volume are read
+        at = ds.DualScatteringTable(a_f, a_b, a_f, a_f, a_f, a_f, volume)  # only a_b and the volume are read
         for m in (0.0, 0.01, 0.5, 1.0, 1.001, 2.5, 40.0, 1e5):
             ours = np.asarray(ds.attenuation_behind(at, jnp.float64(m)))
             np.testing.assert_allclose(ours, np.asarray(ds.backscattering_attenuation(a_f, a_b, reversal, absorbed, m)),
@@ -179,7 +250,7 @@ def table_for(reversal):
     """A table of a lossless fibre that turns ``reversal`` of diffuse light around (all channels)."""
     ones = jnp.ones((ds.TABLE_SIZE, 3))
     a_f, a_b, absorbed = 0.8 * ones, 0.2 * ones, 0.0 * ones
-    return ds.DualScatteringTable(a_f, a_b, ones, ones, ones, ds.backscattering_volume(a_f, a_b, reversal * ones, absorbed))
+    return ds.DualScatteringTable(a_f, a_b, ones, ones, ones, ones, ds.backscattering_volume(a_f, a_b, reversal * ones, absorbed))
 
 
 @pytest.mark.parametrize("a_f", [0.0, 0.3, 0.9, 1.0])

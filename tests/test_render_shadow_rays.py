@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import FibreScene, lit_across_width, lit_directly, nearest_on_axis, ray_starts, width_rays
+from afhfit.render.shadow_rays import (FibreScene, blockers_across_width, crossing_sin2, first_blockers, nearest_on_axis, ray_starts,
+                                      width_rays)
 from afhfit.render.shadows import segment_starts
 from afhfit.shading.base import WIDTH_PARTS
 from test_render_shadows import LIGHT, points_on, strands, wavy_groom
@@ -24,6 +25,17 @@ def own_segments(groom: Groom, position: np.ndarray, strand_id: np.ndarray) -> n
         closer = (distance < best) & (start + k < end)
         best, nearest = np.where(closer, distance, best), np.where(closer, a, nearest)
     return nearest
+
+
+def lit_directly(fibres, direction, starts) -> np.ndarray:
+    """Whether each ray of ``starts`` toward the light leaves the groom unblocked."""
+    return first_blockers(fibres, direction, starts) < 0
+
+
+def lit_across_width(fibres, direction, rays, parts=None) -> np.ndarray:
+    """(WIDTH_PARTS, F): whether the light reaches each part asked for (False where not asked)."""
+    blockers = blockers_across_width(fibres, direction, rays, parts)
+    return (blockers < 0) if parts is None else (blockers < 0) & parts
 
 
 def crossing_pair(offset: float) -> tuple[Groom, np.ndarray, np.ndarray]:
@@ -83,9 +95,30 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
     np.testing.assert_array_equal(result[:, 0], lit)
 
 
+@pytest.mark.parametrize("angle", [0.0, 0.5, 1.2, np.pi / 2])
+def test_crossing_sin2_is_that_of_the_fibre_in_the_way(angle):
+    """Fibre 0 along x, lit from +z through fibre 1, 0.2 above it at ``angle`` to it across the
+    whole width: every part is blocked by fibre 1, and crossing_sin2 is sin^2(angle); without
+    fibre 1 nothing is blocked and it is 0."""
+    t = np.linspace(-0.5, 0.5, 5)[:, None]
+    below = t * [1.0, 0.0, 0.0]
+    above = t * [np.cos(angle), np.sin(angle), 0.0] + [0.0, 0.0, 0.2]
+    point, tangent = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
+    for fibres_drawn, blocked in ((np.stack([below, above]), True), (below[None], False)):
+        groom = strands(fibres_drawn, DIAMETER)
+        rays = width_rays(groom, point, tangent, np.array([DIAMETER]), own_segments(groom, point, np.zeros(1, np.int64)),
+                          np.array([[0.0, 0.0, 1.0]]))
+        blockers = blockers_across_width(FibreScene(groom), np.array([0.0, 0.0, -1.0]), rays)
+        assert np.all((blockers >= 0) == blocked)
+        if blocked:
+            assert np.all(np.searchsorted(groom.offsets, blockers, side="right") - 1 == 1)  # fibre 1's segments
+        value = crossing_sin2(groom, tangent, blockers, np.ones((1, WIDTH_PARTS), np.float32))
+        np.testing.assert_allclose(value, [np.sin(angle) ** 2 if blocked else 0.0], atol=1e-6)
+
+
 def test_only_the_parts_asked_for_are_cast():
-    """lit_across_width(..., parts) casts the parts asked for, as the whole cast finds them, and
-    reads the others unlit (prepare.py asks for the parts the camera sees)."""
+    """blockers_across_width(..., parts) casts the parts asked for, as the whole cast finds them,
+    and reads the others unblocked (prepare.py asks for the parts the camera sees, and reads them unlit)."""
     r = 0.5 * DIAMETER
     x = np.linspace(-0.5, 0.5, 5)[:, None] * [1.0, 0.0, 0.0]
     groom = strands(np.stack([x, x + [0.0, -r, 0.2], x + [0.0, 8 * r, 0.0]]), DIAMETER)
@@ -220,7 +253,9 @@ def test_casting_beyond_the_own_band_first_gives_the_whole_rays_answer():
     segment = own_segments(groom, points, ids)
     fibres = FibreScene(groom)
     whole = cast_past_own_fibres(fibres, points, -LIGHT, segment)
-    assert 0.2 < whole.mean() < 0.8  # both outcomes common
+    assert 0.2 < np.mean(whole < 0) < 0.8  # both outcomes common
     starts = ray_starts(groom, points, segment)
-    np.testing.assert_array_equal(lit_directly(fibres, LIGHT, starts), whole)
+    found = first_blockers(fibres, LIGHT, starts)
+    np.testing.assert_array_equal(found < 0, whole < 0)
+    assert np.mean(found[whole >= 0] == whole[whole >= 0]) > 0.95  # the same fibre, but where one in the own band's stretch came first
     assert np.mean(own_band_distance(starts, -LIGHT) > 0) > 0.99  # every ray crossed its own fibre

@@ -39,7 +39,7 @@ from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, visible_fragments
 from .geometry import shading_geometry
-from .shadow_rays import FibreScene, lit_across_width, width_rays
+from .shadow_rays import FibreScene, blockers_across_width, crossing_sin2, width_rays
 from .shadows import look_up_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -123,8 +123,9 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
             def counts_toward(j):
                 grid = shadow_grid(g, lights[j].direction, settings.shadow_resolution) if grids[j].cancelled() else grids[j].result()
                 in_front, behind = look_up_counts(grid, grid.layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
-                lit = lit_across_width(fibres, lights[j].direction, rays, weighed)
-                return np.concatenate([np.stack([in_front, behind]), lit])  # LIGHT_ROWS
+                blockers = blockers_across_width(fibres, lights[j].direction, rays, weighed)
+                crossing = crossing_sin2(g, frags.tangent, blockers, share_seen)
+                return np.concatenate([np.stack([in_front, behind]), (blockers < 0) & weighed, crossing[None]])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
                 for j, count in zip(missing, pool.map(counts_toward, missing)):
@@ -139,9 +140,9 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     start = time.perf_counter()
     to_lights = -np.stack([light.direction for light in lights])
     per_light = np.stack(counts, axis=-1) if counts else np.zeros((LIGHT_ROWS, len(frags.weight), 0))  # (rows, F, L)
-    in_front, behind, lit = per_light[0], per_light[1], per_light[2:]
+    in_front, behind, lit, crossing = per_light[0], per_light[1], per_light[2:-1], per_light[-1]
     lit_across = np.moveaxis(lit, 0, -1) * share_seen[:, None, :]  # (F, L, parts)
-    geometry = shading_geometry(frags.tangent, to_camera, to_lights, in_front, behind, frags.strand_id, lit_across)
+    geometry = shading_geometry(frags.tangent, to_camera, to_lights, in_front, behind, frags.strand_id, lit_across, crossing)
     timings["angles_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
 

@@ -241,40 +241,59 @@ def width_rays(groom: Groom, position: np.ndarray, tangent: np.ndarray, diameter
     return ray_starts(groom, origin, np.concatenate([segment[k] for k in ask]))
 
 
-def lit_across_width(fibres: FibreScene, direction: np.ndarray, rays: RayStarts, parts: np.ndarray | None = None) -> np.ndarray:
-    """Whether the light reaches each of the WIDTH_PARTS equal parts of each fibre's width as
-    the camera sees it: (WIDTH_PARTS, F) bool, by one shadow ray from the middle of each part
-    (:func:`lit_directly`), ``rays`` those of :func:`width_rays` for the same ``parts`` (default
-    all); the parts not asked for read False.
+def blockers_across_width(fibres: FibreScene, direction: np.ndarray, rays: RayStarts, parts: np.ndarray | None = None) -> np.ndarray:
+    """The first other fibre a ray toward the light meets from each of the WIDTH_PARTS equal parts
+    of each fibre's width as the camera sees it: (WIDTH_PARTS, F) segments (their first point's
+    index), -1 where the light reaches the part unblocked, by one shadow ray from the middle of
+    each part (:func:`first_blockers`), ``rays`` those of :func:`width_rays` for the same ``parts``
+    (default all); the parts not asked for read -1 (the caller knows which it asked for).
 
     Why per part: the light a fibre passes on under a light from behind or beside leaves it
     mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
     from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
-    has what one, two, four and eight parts measured).
+    has what one, two, four and eight parts measured). Which fibre blocks tells how the light it
+    scatters forward arrives (crossing_sin2).
     """
     ask = np.ones((WIDTH_PARTS, len(rays.origin) // WIDTH_PARTS), bool) if parts is None else np.asarray(parts, bool)
-    lit = np.zeros(ask.shape, bool)
-    lit[ask] = lit_directly(fibres, direction, rays)
-    return lit
+    blockers = np.full(ask.shape, -1, np.int64)
+    blockers[ask] = first_blockers(fibres, direction, rays)
+    return blockers
 
 
-def lit_directly(fibres: FibreScene, direction: np.ndarray, starts: RayStarts) -> np.ndarray:
-    """Whether the ray from each point of a fibre in ``starts`` (the one its camera ray meets:
-    seen_surface) toward the light travelling along ``direction`` leaves the groom without
-    meeting another fibre; (N,) bool. Its own segment and the neighbours on the strand are
-    stepped over (module docstring)."""
+def first_blockers(fibres: FibreScene, direction: np.ndarray, starts: RayStarts) -> np.ndarray:
+    """The first other fibre the ray from each point of a fibre in ``starts`` (the one its camera
+    ray meets: seen_surface) toward the light travelling along ``direction`` meets: (N,) segments,
+    -1 where the ray leaves the groom unblocked. Its own segment and the neighbours on the strand
+    are stepped over (module docstring)."""
     origin, own_segment = starts.origin, starts.own_segment
     toward = -np.asarray(direction, np.float64) / np.linalg.norm(direction)
     # A ray into its own fibre meets the own band first (on the wig under the back light, 98% of
     # the rays), and casting again past it doubled the cost. Whether a ray is clear does not
     # depend on the order of its hits (each is stepped over or blocks, by its own rule), so the
     # stretch beyond the own band is cast first, and the stretch before it only for the rays
-    # found clear beyond it.
+    # found clear beyond it: a ray blocked in both stretches reports the fibre beyond its band
+    # (both are within a few diameters of the start).
     split = own_band_distance(starts, toward)
-    clear = cast_past_own_fibres(fibres, origin, toward, own_segment, start=split)
-    near = np.flatnonzero(clear & (split > 0))
-    clear[near] = cast_past_own_fibres(fibres, origin[near], toward, own_segment[near], end=split[near])
-    return clear
+    blockers = cast_past_own_fibres(fibres, origin, toward, own_segment, start=split)
+    near = np.flatnonzero((blockers < 0) & (split > 0))
+    blockers[near] = cast_past_own_fibres(fibres, origin[near], toward, own_segment[near], end=split[near])
+    return blockers
+
+
+def crossing_sin2(groom: Groom, tangent: np.ndarray, blockers: np.ndarray, share_seen: np.ndarray) -> np.ndarray:
+    """ShadingGeometry.crossing_sin2 of F fragments of unit ``tangent`` (F, 3): sin^2 of the angle
+    between the fibre and the first fibre each blocked part's shadow ray meets (``blockers``,
+    (WIDTH_PARTS, F), -1 where none), averaged over the blocked parts weighed by the camera's
+    ``share_seen`` (F, WIDTH_PARTS); 0 where no part the camera sees is blocked."""
+    blocked = blockers >= 0
+    first = np.where(blocked, blockers, 0)
+    axis = (groom.points[first + 1] - groom.points[first]).astype(np.float32)  # (parts, F, 3)
+    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-30)
+    cosine = np.einsum("pfk,fk->pf", axis, tangent.astype(np.float32))
+    weight = np.where(blocked, share_seen.T, 0.0)
+    total = weight.sum(axis=0)
+    mean = np.sum(weight * (1.0 - np.square(cosine)), axis=0) / np.where(total > 0, total, 1.0)
+    return np.clip(mean, 0.0, 1.0).astype(np.float32)
 
 
 def own_band_distance(starts: RayStarts, toward: np.ndarray) -> np.ndarray:
@@ -297,13 +316,14 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
                          start: np.ndarray | None = None, end: np.ndarray | None = None) -> np.ndarray:
     """Whether rays from ``origin`` (N, 3) along the unit ``toward`` (3,), a light's, pass
     through ``fibres`` without meeting another fibre over the stretch [start, end] of each ((N,)
-    distances, default [0, inf)); (N,) bool. They step over the fibres they start in: their own
+    distances, default [0, inf)): the first other fibre each meets, (N,) segments (their first
+    point's index), -1 where none. They step over the fibres they start in: their own
     segment and the two beside it on the strand, any part of the own strand met before the ray
     can have left the own fibre (within d / sin(angle to the fibre) of the start: a ray nearly
     along a fibre runs inside it for that long), and any fibre whose round body contains the
     origin (Mitsuba's round fibres are not met from inside)."""
     if len(origin) == 0:
-        return np.zeros(0, bool)
+        return np.zeros(0, np.int64)
     groom, strand_of_point = fibres.groom, fibres.strand_of_point
     toward = np.asarray(toward, np.float64)
     along = np.broadcast_to(toward, origin.shape)
@@ -312,13 +332,12 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     origin = first + travelled[:, None] * along
     end = None if end is None else np.asarray(end, np.float64)
     own_strand_of = strand_of_point[own_segment]
-    clear = np.zeros(len(origin), bool)
+    blockers = np.full(len(origin), -1, np.int64)
     open_rays = coherent_order(origin, toward)
     for _ in range(MAX_STEPS):
         left = None if end is None else end[open_rays] - travelled[open_rays]
         segment, distance = fibres.first_hits(origin[open_rays], toward, left)
         blocked = segment >= 0
-        clear[open_rays[~blocked]] = True
         segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
         same_strand = blocked & (strand_of_point[segment] == own_strand_of[open_rays])
         own = same_strand & (np.abs(segment - own_segment[open_rays]) <= 1)
@@ -329,13 +348,14 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
         within = np.zeros(len(open_rays), bool)
         within[other] = inside_fibre(groom, first[open_rays[other]], segment[other])
         step = own | within
+        stopped = blocked & ~step
+        blockers[open_rays[stopped]] = segment[stopped]
         open_rays, distance = open_rays[step], distance[step]
         if open_rays.size == 0:
             break
         travelled[open_rays] += distance + STEP_OVER
         origin[open_rays] += (distance + STEP_OVER)[:, None] * along[open_rays]
-    clear[open_rays] = True  # still meeting the own fibre after MAX_STEPS: nothing else was met
-    return clear
+    return blockers  # rays still meeting the own fibre after MAX_STEPS: nothing else was met (-1)
 
 
 def run_inside(groom: Groom, segment: np.ndarray, along: np.ndarray) -> np.ndarray:

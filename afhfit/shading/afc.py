@@ -339,6 +339,36 @@ def azimuthal_reversal_masses(c: LobeControls, lobes) -> jnp.ndarray:
     return jnp.stack([r, tt, trt])
 
 
+def gaussian_second_moment(lower, upper, centre, width):
+    """int_lower^upper (y + centre)^2 g'(width^2, y) dy (closed form, by parts: int y^2 g' =
+    w^2 (mass - [y g']), int y g' = -w^2 [g'])."""
+    mass = unit_height_gaussian_mass(lower, upper, width)
+    g_lower, g_upper = unit_height_gaussian(lower, width), unit_height_gaussian(upper, width)
+    w2 = width**2
+    return (w2 * (mass - upper * g_upper + lower * g_lower) - 2.0 * centre * w2 * (g_upper - g_lower)
+            + centre**2 * mass)
+
+
+def azimuthal_front_spreads(c: LobeControls, lobes) -> jnp.ndarray:
+    """int_{|phi| > pi/2} N'_X (pi - |phi|)^2 dphi per lobe (closed form): the front half's spread
+    about straight through (dual_scattering.turned_variance). In x = pi - |phi|: cos(phi/2) =
+    sin(x/2), 2 int_0^{pi/2} x^2 sin(x/2) dx = 2 (sqrt 2 (8 + 2 pi - pi^2/4) - 16); the TT
+    Gaussian g'(x); glints g'(x - (pi - G)) (gaussian_second_moment)."""
+    zero = jnp.zeros(())
+    cos_half = 2.0 * (SQRT2 * (8.0 + 2.0 * math.pi - math.pi**2 / 4.0) - 16.0)
+    half_pi = 0.5 * math.pi
+    r = jnp.asarray(cos_half) if "r" in lobes else zero
+    tt = 2.0 * gaussian_second_moment(0.0, half_pi, 0.0, c.tt_azimuthal_width) if "tt" in lobes else zero
+    if "trt" in lobes:
+        trt = jnp.asarray(cos_half)
+        if "glints" in lobes:  # x = y + (pi - G), y = G - |phi| in [G - pi, G - pi/2]
+            g = glint_angle(c.glint_angle_range, 0.5)
+            trt = trt + 2.0 * c.glint_intensity * gaussian_second_moment(g - math.pi, g - half_pi, math.pi - g, c.glint_width)
+    else:
+        trt = zero
+    return jnp.stack([r, tt, trt])
+
+
 def window_mass(one_sided, total_one_sided, abs_phi):
     """The mass of a lobe that depends on |phi'| within pi/2 of the outgoing azimuth c = |phi|,
     from its one-sided mass G(x) = int_0^x N du (``one_sided``, with G(pi) = ``total_one_sided``).
@@ -405,6 +435,7 @@ def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
     white_front = energy_theta * (relative * front_mass)
     white_back = energy_theta * (relative * back_mass)
     white_reversal = energy_theta * (relative * azimuthal_reversal_masses(c, lobes))
+    white_spread = energy_theta * (relative * azimuthal_front_spreads(c, lobes))
     total = jnp.sum(white_front + white_back, axis=1)  # (T,)
     has_energy = total > ENERGY_FLOOR
     inverse = jnp.where(has_energy, 1.0 / jnp.where(has_energy, total, 1.0), 0.0)
@@ -415,6 +446,7 @@ def normalised_lobes(c: LobeControls, lobes) -> NormalisedLobes:
         back=w_back * color,
         absorbed=jnp.sum((w_front + w_back) * (1.0 - color), axis=1),
         reversal=(white_reversal * inverse[:, None])[..., None] * color,
+        front_spread=(white_spread * inverse[:, None])[..., None] * color,
         shift=shift,
         variance=width**2,
     )
@@ -519,7 +551,7 @@ class AFCShader(ds.DualScatteringShader):
         geom = broadcast_geometry(geom)
         table, inverse_energy = self.multiple_scattering_table(params) if table is None else table
         at, inverse_energy = ds.lookup((table, inverse_energy), geom.theta_i)
-        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2)
+        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2, ds.turned_variance(at, geom.crossing_sin2))
         theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
         inverse_cos2_theta_d = geom.inverse_cos2_theta_d
 

@@ -34,7 +34,7 @@ jax.config.update("jax_default_matmul_precision", "highest")
 
 DEEP_VOLUME = 1e4  # fibres behind a point that make the volume beneath it semi-infinite to the light
 # The fibre's width as the camera sees it (offset h in [-1, 1]) in equal parts, each lit as its own
-# shadow ray finds it (render/shadow_rays.lit_across_width, research.visibility_across). On the
+# shadow ray finds it (render/shadow_rays.blockers_across_width, research.visibility_across). On the
 # blond 100k wig, the direct light under back_left / top_back against Mitsuba's: one part 1.35x /
 # 1.36x, two 1.16x / 1.23x, four 1.07x / 1.14x, eight 1.10x (back_left); four, weighed by the
 # camera's rays too (render/prepare.seen_share), 0.91x / 1.04x. With the references re-rendered
@@ -65,6 +65,10 @@ class ShadingGeometry(eqx.Module):
     # parts it sees make up for it): the shaders average over the parts, and its mean is directFraction
     lit_across: Float[Array, "... parts"]
     hairs_behind: Float[Array, "..."]  # fibres beyond the point along the light (DEEP_VOLUME: the model's)
+    # sin^2 of the angle between the fibre and the first fibres its shadow rays meet (mean over the
+    # blocked parts it shows; 0 where none is): how much of the forward-scattered light's azimuthal
+    # spread about those fibres turns into longitudinal spread about this one (dual_scattering.turned_variance)
+    crossing_sin2: Float[Array, "..."]
     strand_random: Float[Array, "..."]  # uniform in [0, 1), fixed per strand (glint angles)
     cos_theta_i: Float[Array, "..."]
     inverse_cos2_theta_d: Float[Array, "..."]  # 1 / cos^2(theta_d), floored (lobes.inverse_cos2)
@@ -76,20 +80,21 @@ class ShadingGeometry(eqx.Module):
         return jnp.mean(self.lit_across, axis=-1)
 
 
-def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None, lit_across=None) -> ShadingGeometry:
+def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None, lit_across=None,
+             crossing_sin2=0.0) -> ShadingGeometry:
     """A :class:`ShadingGeometry` from array-likes (defaults: lit directly, middle glint angle,
-    a volume of fibres beneath as deep as Dual Scattering's semi-infinite one). ``lit_across``
-    (..., WIDTH_PARTS) defaults to the model's real-time blend of the count, clip(1 - n), on the
-    whole width."""
+    a volume of fibres beneath as deep as Dual Scattering's semi-infinite one, the fibres in front
+    parallel to this one, as the model takes them). ``lit_across`` (..., WIDTH_PARTS) defaults to
+    the model's real-time blend of the count, clip(1 - n), on the whole width."""
     hairs_behind = DEEP_VOLUME if hairs_behind is None else hairs_behind
-    theta_i, theta_r, phi, hair_count, strand_random, hairs_behind = (
-        jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind)
+    theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, crossing_sin2 = (
+        jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, crossing_sin2)
     )
     if lit_across is None:
         lit_across = jnp.repeat(jnp.clip(1.0 - hair_count, 0.0, 1.0)[..., None], WIDTH_PARTS, axis=-1)
     return ShadingGeometry(
         theta_i=theta_i, theta_r=theta_r, phi=phi, hair_count=hair_count, lit_across=jnp.asarray(lit_across),
-        hairs_behind=hairs_behind, strand_random=strand_random,
+        hairs_behind=hairs_behind, strand_random=strand_random, crossing_sin2=crossing_sin2,
         cos_theta_i=jnp.cos(theta_i),
         inverse_cos2_theta_d=inverse_cos2(0.5 * (theta_r - theta_i)),
         cos_half_phi=jnp.maximum(jnp.cos(0.5 * phi), 0.0),

@@ -83,6 +83,7 @@ class LobeEnergies(eqx.Module):
     shift: Float[Array, "X"]  # alpha_X, radians, in theta_h
     variance: Float[Array, "X"]  # beta_X^2, radians^2
     reversal: Float[Array, "T X 3"]  # int E(phi) (1 - |phi|/pi) dphi: what turns diffuse light around
+    front_spread: Float[Array, "T X 3"]  # int_{|phi| > pi/2} E(phi) (pi - |phi|)^2 dphi: the front energy's spread about straight through
     window: Float[Array, "T W X 3"] | None = None  # energy into |phi' - phi| < pi/2, phi = WINDOW_CENTRES
 
 
@@ -113,6 +114,7 @@ class DualScatteringTable(eqx.Module):
     a_f: Float[Array, "T 3"]  # average forward attenuation
     a_b: Float[Array, "T 3"]  # average backward attenuation
     beta_f2: Float[Array, "T 3"]  # average forward variance
+    azimuthal_f2: Float[Array, "T 3"]  # the forward-scattered light's azimuthal variance about straight through
     delta_b: Float[Array, "T 3"]  # average backscattering shift
     sigma_b2: Float[Array, "T 3"]  # average backscattering variance
     volume: BackscatteringVolume  # A_b's parts independent of the fibres behind (backscattering_volume)
@@ -148,7 +150,30 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
     spread_3 = jnp.sqrt(2.0 * beta_f2 + 3.0 * beta_b2)
     sigma_b = (1.0 + DENSITY_BACK * a_f2) * (spread_1 + a_b2 * spread_3) / (1.0 + a_b2)  # a_b cancelled
     volume = backscattering_volume(a_f, a_b, jnp.sum(energies.reversal, axis=1), energies.absorbed)
-    return DualScatteringTable(a_f, a_b, beta_f2, delta_b, sigma_b**2, volume)
+    forward = a_f > WEIGHT_FLOOR
+    azimuthal_f2 = jnp.where(forward, jnp.sum(energies.front_spread, axis=1) / jnp.where(forward, a_f, 1.0), 0.0)
+    return DualScatteringTable(a_f, a_b, beta_f2, azimuthal_f2, delta_b, sigma_b**2, volume)
+
+
+def turned_variance(at: DualScatteringTable, crossing_sin2):
+    """The spread the fibres in the way add to the forward-scattered light as the point's fibre
+    sees it, sin^2(psi) sigma_phi^2: the table ``at`` looked up at the point's theta_i, psi the
+    angle between the point's fibre and the first fibres in the way (ShadingGeometry.crossing_sin2).
+
+    Zinke et al. take the fibres in front parallel to the point's: a fibre's forward scattering
+    then spreads the light in azimuth about an axis the point shares, which leaves its inclination
+    to the point's fibre, and the longitudinal spread beta_f^2 is all that reaches M. A fibre at an
+    angle psi spreads it about its own axis (by sigma_phi^2, mostly TT's azimuthal spread: about
+    0.4 rad^2 for the blond reference material), and of a turn about that axis the share sin^2 psi
+    is a turn about an axis across the point's fibre, which changes the light's inclination to it.
+    Only the first fibres' angle is known (the shadow rays stop there), so it is added once, not
+    once per fibre crossed. Measured against Mitsuba (research shader at the references'
+    material, benchmarks/bench_transport.py and bench_fit_bias.py): on the blond wig the multiple
+    scattering under the back light went from 0.90x to 0.95x Mitsuba's, under the side light from
+    1.14x to 1.10x, and the research fit's Gauss-Newton step from the true material from beta_m
+    +10%, tilt -0.66 deg to beta_m +4.8%, tilt -0.25 deg; once per fibre crossed it overshot the
+    sparse wig's (under the top light 0.46x -> 1.26x blond, brown 0.49x -> 2.47x)."""
+    return crossing_sin2 * at.azimuthal_f2
 
 
 def semi_infinite_reflectance(r, t, absorbed):
@@ -305,10 +330,11 @@ class PathToLight(eqx.Module):
         return (1.0 - self.direct_fraction) * self.variance
 
 
-def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
+def path_to_light(hair_count, lit, a_f, beta_f2, turned=0.0) -> PathToLight:
     """directFraction = ``lit`` (ShadingGeometry.lit, the share of the fibre the light reaches
     unblocked, from shadow rays), and T_f = a_f^n and sigma_f^2 = n beta_f^2 averaged over the
-    counts n that occur about their mean lambda = ``hair_count``.
+    counts n that occur about their mean lambda = ``hair_count``, plus the ``turned`` variance of
+    the fibres in the way that are not parallel to the point's (turned_variance).
 
     The grid deposits each fibre's projected area, so the fibres a ray toward the light crosses
     are a Poisson process along it, of mean lambda around the point. A ray the shadow rays find
@@ -342,7 +368,7 @@ def path_to_light(hair_count, lit, a_f, beta_f2) -> PathToLight:
         direct_fraction=lit,
         scattered=crossed * ((1.0 - lit) + lit * -jnp.expm1(-hair_count)),  # none around: none through the gaps
         crossed=crossed,
-        variance=(lam / some) * beta_f2,
+        variance=(lam / some) * beta_f2 + turned,
     )
 
 

@@ -262,6 +262,36 @@ def azimuthal_reversal_mass(exit_phi, s):
     return (q(math.pi - e) - 2.0 * q(-e) + q(-math.pi - e)) / math.pi
 
 
+_FRONT_NODES, _FRONT_WEIGHTS = np.polynomial.legendre.leggauss(16)
+
+
+def azimuthal_front_spread(exit_phi, s):
+    """int_{|phi| > pi/2} N_p (pi - |phi|)^2 dphi: the spread of N_p's front half about straight
+    through (dual_scattering.turned_variance). On phi in [pi/2, pi], by parts twice with the CDF
+    C and its integral Q (periodic_cdf_integral), both closed form:
+
+        int (pi - phi)^2 N = -(pi/2)^2 C(pi/2) + 2 (-(pi/2) Q(pi/2) + int_{pi/2}^{pi} Q dphi),
+
+    the last by Gauss-Legendre on either side of the lobe's centre (Q's slope is C, a step there
+    for a razor-thin lobe: smooth on each side); the half phi < 0 is the same with the lobe
+    mirrored, Phi -> -Phi."""
+    half_pi = 0.5 * math.pi
+    dtype = jnp.result_type(exit_phi)
+    nodes, weights = (0.5 * (1.0 + jnp.asarray(_FRONT_NODES, dtype)), 0.5 * jnp.asarray(_FRONT_WEIGHTS, dtype))
+
+    def integral(lower, upper, centre):  # int_lower^upper Q(phi - centre) dphi
+        phi = lower[..., None] + (upper - lower)[..., None] * nodes
+        return (upper - lower) * jnp.sum(weights * periodic_cdf_integral(phi - centre[..., None], s), axis=-1)
+
+    def one_side(centre):
+        bend = jnp.clip(wrap_angle(centre), half_pi, math.pi)  # where Q bends, if in the half
+        integral_q = integral(jnp.full_like(bend, half_pi), bend, centre) + integral(bend, jnp.full_like(bend, math.pi), centre)
+        return (-(half_pi**2) * periodic_cdf(half_pi - centre, s)
+                + 2.0 * (-half_pi * periodic_cdf_integral(half_pi - centre, s) + integral_q))
+
+    return one_side(exit_phi) + one_side(-exit_phi)
+
+
 # ---------------------------------------------------------------- the fibre across its width
 
 
@@ -334,18 +364,20 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
     normalisation (module docstring): for a path at inclination theta, int S cos(theta_i) domega_i
     over the half. M_p integrates to 1 over theta_i, so E_p = 1/2 int A_p(h, theta) m_p(h) dh with
     m_p Np's mass in the half (closed form; the residual's is 1/2), and the reversal energy with
-    azimuthal_reversal_mass (the residual's is 1/2). Lobes left out count as absorbed, so
+    azimuthal_reversal_mass (the residual's is 1/2), and the front spread with
+    azimuthal_front_spread (the residual's is pi^2 / 24). Lobes left out count as absorbed, so
     front + back + absorbed = 1."""
     crossing = fibre_crossing(params, ds.TABLE_THETA_I)
     s = logistic_scale(params.azimuthal_roughness)
 
-    def energy(mass):  # (T, H, 3 lobes) masses of N_p, the residual's 1/2 appended: (T, P, 3)
-        mass = jnp.concatenate([mass, jnp.full(mass.shape[:-1] + (1,), 0.5, mass.dtype)], axis=-1)
+    def energy(mass, residual=0.5):  # (T, H, 3 lobes) masses of N_p, the residual's appended: (T, P, 3)
+        mass = jnp.concatenate([mass, jnp.full(mass.shape[:-1] + (1,), residual, mass.dtype)], axis=-1)
         return jnp.einsum("h,thp,thpc->tpc", crossing.weight, mass, crossing.attenuation)
 
     back_mass = azimuthal_back_mass(crossing.exit_azimuth, s)
     back, front = energy(back_mass), energy(1.0 - back_mass)
     reversal = energy(azimuthal_reversal_mass(crossing.exit_azimuth, s))
+    front_spread = energy(azimuthal_front_spread(crossing.exit_azimuth, s), math.pi**2 / 24.0)
     absorbed = jnp.einsum("h,thc->tc", crossing.weight, crossing.absorbed)
     present = jnp.asarray([x in lobes for x in LOBES], dtype=front.dtype)[None, :, None]
     absorbed = absorbed + jnp.sum((1.0 - present) * (front + back), axis=1)
@@ -354,6 +386,7 @@ def lobe_energies(params: ResearchParams, lobes=frozenset(LOBES)) -> ds.LobeEner
         back=back * present,
         absorbed=absorbed,
         reversal=reversal * present,
+        front_spread=front_spread * present,
         shift=lobe_shifts(params.cuticle_tilt),
         variance=0.25 * longitudinal_variance(params.longitudinal_roughness),  # v_p is in theta_i + theta_r = 2 theta_h
         window=window_energies(crossing, s) * present[:, None],
@@ -454,7 +487,7 @@ class ResearchShader(ds.DualScatteringShader):
         energies, table = self.multiple_scattering_table(params) if table is None else table
         at = ds.lookup(table, geom.theta_i)
         window = ds.lookup_window(energies.window, geom.theta_i, jnp.abs(geom.phi))  # (P, 3, ...)
-        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2)
+        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2, ds.turned_variance(at, geom.crossing_sin2))
         A_b = ds.attenuation_behind(at, geom.hairs_behind)  # the volume behind each point
         f_back = ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, at.delta_b, at.sigma_b2 + path.back_variance)
         f_scatter = forward_scattering(params, window, geom.theta_i, geom.theta_r, path.variance)
