@@ -1,7 +1,7 @@
 """Everything about a scene that does not depend on the shading controls, computed once and cached.
 
 prepare_scene: groom -> fragments (camera rays: visibility and coverage, fragments.py) -> per light the fibres
-between each fragment and the light, behind it, and which parts of its width the light reaches
+between each fragment and the light, behind it, which parts of its width the light reaches and at what angle the first fibres in the way cross it
 (shadow_rays.py, shadows.py) -> shading angles (geometry.py), placed on the
 local JAX devices with the fragment axis sharded. The fragments and each light's hair counts are
 cached on disk (cache.py: npz under $AFHFIT_CACHE, default ~/.cache/afhfit), keyed by everything they

@@ -43,6 +43,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from ..groom.strands import Groom
@@ -285,15 +286,32 @@ def crossing_sin2(groom: Groom, tangent: np.ndarray, blockers: np.ndarray, share
     between the fibre and the first fibre each blocked part's shadow ray meets (``blockers``,
     (WIDTH_PARTS, F), -1 where none), averaged over the blocked parts weighed by the camera's
     ``share_seen`` (F, WIDTH_PARTS); 0 where no part the camera sees is blocked."""
-    blocked = blockers >= 0
-    first = np.where(blocked, blockers, 0)
-    axis = (groom.points[first + 1] - groom.points[first]).astype(np.float32)  # (parts, F, 3)
-    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-30)
-    cosine = np.einsum("pfk,fk->pf", axis, tangent.astype(np.float32))
-    weight = np.where(blocked, share_seen.T, 0.0)
-    total = weight.sum(axis=0)
-    mean = np.sum(weight * (1.0 - np.square(cosine)), axis=0) / np.where(total > 0, total, 1.0)
-    return np.clip(mean, 0.0, 1.0).astype(np.float32)
+    out = np.zeros(len(tangent), np.float32)
+    _crossing_sin2(groom.points, np.ascontiguousarray(tangent, np.float32), np.ascontiguousarray(blockers),
+                   np.ascontiguousarray(share_seen, np.float32), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _crossing_sin2(points, tangent, blockers, share_seen, out):
+    """:func:`crossing_sin2`, compiled: the blockers' segments are gathered at random from the whole
+    groom, which numpy did in 0.57 s a light on the 100k wig (8 parts of 324k fragments)."""
+    for f in range(tangent.shape[0]):
+        total, weighed = 0.0, 0.0
+        for part in range(blockers.shape[0]):
+            b = blockers[part, f]
+            if b < 0:
+                continue
+            x = points[b + 1, 0] - points[b, 0]
+            y = points[b + 1, 1] - points[b, 1]
+            z = points[b + 1, 2] - points[b, 2]
+            cosine = x * tangent[f, 0] + y * tangent[f, 1] + z * tangent[f, 2]
+            length2 = max(x * x + y * y + z * z, 1e-30)
+            w = share_seen[f, part]
+            weighed += w * (1.0 - cosine * cosine / length2)
+            total += w
+        if total > 0.0:
+            out[f] = min(max(weighed / total, 0.0), 1.0)
 
 
 def own_band_distance(starts: RayStarts, toward: np.ndarray) -> np.ndarray:
