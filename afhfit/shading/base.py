@@ -81,12 +81,14 @@ class ShadingGeometry(eqx.Module):
 
 
 def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None, lit_across=None,
-             crossing_sin2=0.0) -> ShadingGeometry:
+             crossing_sin2=None) -> ShadingGeometry:
     """A :class:`ShadingGeometry` from array-likes (defaults: lit directly, middle glint angle,
     a volume of fibres beneath as deep as Dual Scattering's semi-infinite one, the fibres in front
     parallel to this one, as the model takes them). ``lit_across`` (..., WIDTH_PARTS) defaults to
-    the model's real-time blend of the count, clip(1 - n), on the whole width."""
+    the model's real-time blend of the count, clip(1 - n), on the whole width; ``crossing_sin2``
+    to 0 in the count's shape."""
     hairs_behind = DEEP_VOLUME if hairs_behind is None else hairs_behind
+    crossing_sin2 = jnp.zeros_like(jnp.asarray(hair_count)) if crossing_sin2 is None else crossing_sin2
     theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, crossing_sin2 = (
         jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, crossing_sin2)
     )
