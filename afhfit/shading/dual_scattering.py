@@ -20,6 +20,8 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
 - the backscattering spread is the A1/A3-weighted mean of the two spreads,
   sigma_b = (1 + d_b a_f^2) (a_b s1 + a_b^3 s3) / (a_b + a_b^3); the published denominator
   a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
+- the fibres in the way are not taken parallel to the point's: sin^2 of their angle to its fibre
+  times the forward scattering's azimuthal spread is added to sigma_f^2 (turned_variance, why there);
 - the forward-scattered light arriving at a blocked point is sent back as direct light is,
   d_b T_blocked f_back, without the pseudo code's factor pi (combine_multiple, why there);
 - (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
