@@ -82,16 +82,23 @@ def test_research_reversal_mass_is_the_diffuse_turning_around_share(s):
             assert ours == pytest.approx(expected, abs=1e-7)
 
 
-@pytest.mark.parametrize("width", [0.5, 20.0, 80.0])
-def test_afc_reversal_masses_are_the_diffuse_turning_around_share(width):
+def afc_lobes_of_width(width):
+    """The AFC default lobes with TT and glints ``width`` degrees wide (glints twice as bright):
+    (controls, glint angle, N'_X as functions of phi for R, TT and TRT with glints)."""
     values = {k: v for k, v in default_preset("afc").values.items() if not isinstance(v, dict)}
     c = afc.params_from_values({**values, "tt_azimuthal_width": width, "glint_width": width, "glint_intensity": 2.0}, "test").single
-    with jax.enable_x64(True):
-        ours = np.asarray(afc.azimuthal_reversal_masses(c, frozenset(afc.LOBES + ("glints",))))
     g, w = float(afc.glint_angle(c.glint_angle_range, 0.5)), math.radians(width)
     gauss = lambda x: math.exp(-0.5 * (x / w) ** 2)
     lobes = [lambda phi: math.cos(phi / 2), lambda phi: gauss(math.pi - abs(phi)),
              lambda phi: math.cos(phi / 2) + 2.0 * gauss(g - abs(phi))]
+    return c, g, lobes
+
+
+@pytest.mark.parametrize("width", [0.5, 20.0, 80.0])
+def test_afc_reversal_masses_are_the_diffuse_turning_around_share(width):
+    c, g, lobes = afc_lobes_of_width(width)
+    with jax.enable_x64(True):
+        ours = np.asarray(afc.azimuthal_reversal_masses(c, frozenset(afc.LOBES + ("glints",))))
     for k, lobe in enumerate(lobes):
         expected = integrate.quad(lambda phi: lobe(phi) * (1 - abs(phi) / math.pi), -math.pi, math.pi,
                                   points=[-g, 0.0, g], limit=400, epsabs=1e-12)[0]
@@ -102,13 +109,9 @@ def test_afc_reversal_masses_are_the_diffuse_turning_around_share(width):
 def test_afc_front_spreads_are_the_front_halfs_second_moment(width):
     """azimuthal_front_spreads = int_{|phi| > pi/2} N'_X (pi - |phi|)^2 dphi (closed form) against
     quadrature, razor-thin to flat lobes, glints included."""
-    values = {k: v for k, v in default_preset("afc").values.items() if not isinstance(v, dict)}
-    c = afc.params_from_values({**values, "tt_azimuthal_width": width, "glint_width": width, "glint_intensity": 2.0}, "test").single
+    c, g, lobes = afc_lobes_of_width(width)
     with jax.enable_x64(True):
         ours = np.asarray(afc.azimuthal_front_spreads(c, frozenset(afc.LOBES + ("glints",))))
-    g, w = float(afc.glint_angle(c.glint_angle_range, 0.5)), math.radians(width)
-    gauss = lambda x: math.exp(-0.5 * (x / w) ** 2)
-    lobes = [lambda phi: math.cos(phi / 2), lambda phi: gauss(math.pi - phi), lambda phi: math.cos(phi / 2) + 2.0 * gauss(g - phi)]
     for k, lobe in enumerate(lobes):  # both halves of the front: twice the integral over phi in [pi/2, pi]
         expected = 2 * integrate.quad(lambda phi: lobe(phi) * (math.pi - phi) ** 2, math.pi / 2, math.pi,
                                       points=[g] if math.pi / 2 < g < math.pi else None, limit=400, epsabs=1e-12)[0]
