@@ -100,3 +100,32 @@ def test_a_gauss_newton_step_recovers_a_small_shift_and_splits_over_the_lights()
     np.testing.assert_allclose(pieces[0] + pieces[1], step, rtol=1e-4, atol=1e-6)
     own_space = residual_data(prepared, reference, mask, LEVELS, 0.01)  # the last piece on its own scale: not additive
     assert not np.allclose(own_space.space.mean, whole.space.mean, rtol=1e-4)
+
+
+def test_the_chunked_image_jacobian_is_the_whole_renders():
+    """fit/jacobian.image_jacobian (many small chunks, the Dual Scattering table expanded about y
+    once) against jax.jacfwd of the whole render, for both shaders with a table, on fragments
+    whose blockers cross them (the table's turned spread then reaches the images)."""
+    import dataclasses
+
+    from afhfit.fit.jacobian import image_jacobian
+    from afhfit.io.presets import default_preset
+
+    prepared = synthetic_prepared(size=16, lights=2)
+    crossing = np.random.default_rng(3).uniform(size=prepared.geometry.hair_count.shape)
+    prepared = dataclasses.replace(prepared, geometry=dataclasses.replace(
+        prepared.geometry, crossing_sin2=jnp.asarray(crossing, jnp.float32)))
+    for kind, free in (("research", {"ior", "absorption", "longitudinal_roughness", "azimuthal_roughness"}),
+                       ("afc", {"tt_azimuthal_width", "forward_intensity", "back_width", "r_shift"})):
+        start = default_preset(kind).params
+        shader = shader_for(kind, start)
+        par = parametrisation(start, frozenset(free), shader)
+        y = jnp.asarray(par.coordinates(start))
+        whole = jax.jacfwd(lambda y: rendering.render_linear(shader, par.params(y), prepared))(y)
+        chunks = fragment_chunks(prepared, chunk=32)
+        assert chunks.offset.shape[0] >= 8
+        chunked = jax.jit(lambda y: image_jacobian(shader, par, y, chunks))(y)
+        expected = np.asarray(whole).reshape(chunked.shape)
+        scale = np.abs(expected).max(axis=(0, 1, 2))  # per coordinate
+        assert np.all(scale > 0)
+        np.testing.assert_allclose(np.asarray(chunked) / scale, expected / scale, atol=2e-5, err_msg=kind)

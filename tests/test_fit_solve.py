@@ -57,3 +57,13 @@ def test_rejections_in_a_row_after_progress_stall_a_stage():
     converged = [(879.4, 0.0), (668.3, 0.3), (665.76, 0.07)] + [(665.76, 0.0)] * 4
     assert not stalled(trace_of(*converged), 0, 1e-3)
     assert stalled(trace_of(*(converged + [(665.76, 0.0)])), 0, 1e-3)
+
+
+def test_a_coarse_stage_stalls_once_its_gains_are_small_against_its_progress():
+    # the coarsest stage of a fit: a big drop, then a creep of 0.4% an iteration (> 10 rtol over
+    # the window), which only the last stage should spend its iterations on
+    creeping = [(7164.0, 0.0), (4961.0, 2.9), (1707.0, 1.8), (474.0, 0.9)] + [
+        (440.0 * 0.996**k, 0.2) for k in range(6)]
+    assert stalled(trace_of(*creeping), 0, 1e-3, coarse=True)
+    assert not stalled(trace_of(*creeping), 0, 1e-3)
+    assert not stalled(trace_of(*creeping[:-2]), 0, 1e-3, coarse=True)  # the window still holds a big step

@@ -11,7 +11,9 @@ jax.jacfwd (n tangents, vectorised), and added into the image Jacobian at the wi
 inside one lax.scan. Peak memory is one chunk's tangents plus the (L, H*W, 3, n) result.
 
 The chunks' windows all have the same (static) width: the widest pixel span of any chunk.
-Padding fragments have weight 0.
+Padding fragments have weight 0. The shader's table (Dual Scattering's, which depends on y alone)
+and its Jacobian are computed once, not per chunk: each chunk sees the table's first-order
+expansion about y, table(y) + d table/dy (y' - y), whose value and Jacobian at y' = y are exact.
 """
 
 from __future__ import annotations
@@ -86,9 +88,13 @@ def image_jacobian(shader, parametrisation, y, chunks: FragmentChunks) -> jnp.nd
     lights = chunks.template.irradiance.shape[0]
     window = chunks.template.width
 
-    def chunk_images(y, pixel, weight, geometry):
+    table_of = lambda y: shader.multiple_scattering_table(parametrisation.params(y))  # noqa: E731
+    table, table_slope = table_of(y), jax.jacfwd(table_of)(y)
+
+    def chunk_images(y_chunk, pixel, weight, geometry):
         scene = dataclasses.replace(chunks.template, pixel=pixel, weight=weight, geometry=geometry)
-        return rendering.render_linear(shader, parametrisation.params(y), scene)[:, 0]  # (L, window, 3)
+        expanded = jax.tree.map(lambda value, slope: value + slope @ (y_chunk - y), table, table_slope)
+        return rendering.render_linear(shader, parametrisation.params(y_chunk), scene, expanded)[:, 0]  # (L, window, 3)
 
     def add_chunk(total, xs):
         offset, pixel, weight, geometry = xs

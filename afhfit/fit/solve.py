@@ -177,14 +177,18 @@ class StageResult:
 
 
 STALL_WINDOW = 5  # iterations over which a stage must still make progress
-# The coarser stages only bring the fit into the finest one's basin: they stall at this times
-# rtol (a stage's loss creeping down 0.2% an iteration, the coarsest of the blond fit at 128x128
-# ran all its max_steps)
+# The coarser stages only bring the fit into the finest one's basin, and an iteration costs the
+# same at every stage (the Jacobian is the whole render's): they stall at this times rtol, or
+# once their last STALL_WINDOW steps gained less than COARSE_STAGE_SHARE of what the stage has
+# gained (the coarsest stage of the blond fit at 128x128 crept down 0.4% an iteration for 25
+# iterations, 55 s, after it had gained 94% of its loss)
 COARSE_STAGE_TOLERANCE = 10.0
+COARSE_STAGE_SHARE = 0.01
 
 
-def stalled(trace: Trace, stage: int, rtol: float) -> bool:
-    """The stage's loss fell by less than rtol (relative) over its last STALL_WINDOW accepted steps.
+def stalled(trace: Trace, stage: int, rtol: float, coarse: bool = False) -> bool:
+    """The stage's loss fell by less than rtol (relative) over its last STALL_WINDOW accepted
+    steps; a ``coarse`` stage's also by less than COARSE_STAGE_SHARE of its own gain so far.
 
     Optimistix's own test also asks the step in y to be small, which a fit to images that no
     control set matches exactly (noise, another groom) meets only after many steps that each
@@ -202,7 +206,11 @@ def stalled(trace: Trace, stage: int, rtol: float) -> bool:
         return True  # after progress, STALL_WINDOW rejections in a row (a trust region shrinks 4x at each)
     if len(accepted) <= STALL_WINDOW:
         return False
-    return accepted[-STALL_WINDOW - 1] - accepted[-1] < rtol * abs(accepted[-1])
+    gain = accepted[-STALL_WINDOW - 1] - accepted[-1]
+    if coarse:
+        return gain < max(COARSE_STAGE_TOLERANCE * rtol * abs(accepted[-1]),
+                          COARSE_STAGE_SHARE * (points[0]["loss"] - accepted[-1]))
+    return gain < rtol * abs(accepted[-1])
 
 
 def run_stage(
@@ -219,10 +227,11 @@ def run_stage(
     progress=sys.stderr,
     rtol: float = 0.0,
     trust_region: jax.Array | None = None,
+    coarse: bool = False,
 ) -> StageResult:
     """Iterate one stage from y0 until the solver stops, the loss stalls (:func:`stalled`),
     max_steps, a non-finite loss or Ctrl-C. ``trust_region``: the step size a trust-region
-    solver starts with (default: the solver's own, 1)."""
+    solver starts with (default: the solver's own, 1); ``coarse``: a stage before the last."""
     y = jnp.asarray(y0)
     best_y, best_loss, steps = np.asarray(y0), math.inf, 0
     previous = np.asarray(y0)
@@ -249,7 +258,7 @@ def run_stage(
                 print(progress_line(compiled.name, stage, stages, iteration, loss, step, clock.seconds), file=progress, flush=True)
             if heldout is not None and heldout_every > 0 and clock.seconds - clock.last_heldout >= heldout_every:
                 record_heldout(trace, heldout, best_y, clock, stage)
-            if bool(done) or stalled(trace, stage, rtol):
+            if bool(done) or stalled(trace, stage, rtol, coarse):
                 break
     except KeyboardInterrupt:
         interrupted = True
@@ -328,7 +337,7 @@ def run_solver(problem, name: str, settings: FitSettings, progress=sys.stderr) -
         return run_stage(
             compiled, y_start, problem.args(index), settings.max_steps, index, stages, trace, clock,
             heldout, settings.heldout_every, progress,
-            settings.rtol * (COARSE_STAGE_TOLERANCE if index < stages - 1 else 1.0), trust_region,
+            settings.rtol, trust_region, coarse=index < stages - 1,
         )
 
     best, steps = None, 0

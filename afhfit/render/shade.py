@@ -23,14 +23,15 @@ from .prepare import FRAGMENT_AXIS, PreparedScene
 CHUNK_PAIRS = 1 << 14  # (fragment, light) pairs shaded together
 
 
-def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:
+def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None,
+               table=None) -> jax.Array:
     """sum_f weight_f E_l L_r(f, l) per pixel, channels first as the shaders give it: (3, n_pixels, L).
 
-    The shader's per-evaluation table is computed once, outside the chunks (:func:`chunked_sum`).
-    ``sharded_over``: the mesh axis the fragments are split over, inside shard_map (each
-    device's sum differs).
+    The shader's per-evaluation table is computed once, outside the chunks (:func:`chunked_sum`),
+    unless given. ``sharded_over``: the mesh axis the fragments are split over, inside shard_map
+    (each device's sum differs).
     """
-    table = shader.multiple_scattering_table(params)
+    table = shader.multiple_scattering_table(params) if table is None else table
     shade = lambda chunk_geometry: shader.radiance(params, chunk_geometry, table)  # noqa: E731
     return chunked_sum(shade, 3, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
 
@@ -102,18 +103,20 @@ def with_background(images: jax.Array, prepared: PreparedScene) -> jax.Array:
     return images + uncovered * jnp.asarray(prepared.background, jnp.float32)
 
 
-def render_linear(shader, params, prepared: PreparedScene) -> jax.Array:
+def render_linear(shader, params, prepared: PreparedScene, table=None) -> jax.Array:
     """Linear RGB images (L, H, W, 3) float32 of the prepared lights; differentiable in ``params``.
 
     ``prepared`` comes from :func:`prepare_scene`, whose fragment axis is a multiple of the local
-    device count (shard_map splits it evenly).
+    device count (shard_map splits it evenly). ``table``: the shader's
+    ``multiple_scattering_table(params)`` where the caller has it (default: computed here).
     """
     n_pixels = prepared.width * prepared.height
 
-    def partial_sum(params, pixel, weight, geometry, irradiance, sharded_over):
-        return shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+    def partial_sum(params_and_table, pixel, weight, geometry, irradiance, sharded_over):
+        params, table = params_and_table
+        return shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels, sharded_over, table)
 
-    images = as_images(summed_over_devices(partial_sum, params, prepared), prepared)[0]
+    images = as_images(summed_over_devices(partial_sum, (params, table), prepared), prepared)[0]
     return with_background(images, prepared).astype(jnp.float32)
 
 
