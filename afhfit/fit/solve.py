@@ -1,7 +1,8 @@
 """The solvers and the loop that drives them one step at a time.
 
 Least squares (Optimistix): Levenberg-Marquardt ("lm", the default), Gauss-Newton ("gn"),
-Dogleg ("dogleg"), on the residual vector r(y). Minimisers on the loss 0.5 |r|^2: BFGS
+Dogleg ("dogleg"), on the residual vector r(y); the trust-region two linearise r only at the
+points they accept (gauss_newton.py). Minimisers on the loss 0.5 |r|^2: BFGS
 ("bfgs", Optimistix) and Adam ("adam", Optax through optx.OptaxMinimiser), the first-order
 baseline.
 
@@ -29,6 +30,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
+from . import gauss_newton
 from .settings import FitSettings
 
 LEAST_SQUARES = ("lm", "gn", "dogleg")
@@ -45,11 +47,11 @@ def make_solver(name: str, settings: FitSettings):
     """The Optimistix solver called ``name`` (settings.SOLVERS)."""
     rtol, atol = settings.rtol, settings.atol
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol, atol)
+        return gauss_newton.LevenbergMarquardt(rtol, atol)
     if name == "gn":
         return optx.GaussNewton(rtol, atol)
     if name == "dogleg":
-        return optx.Dogleg(rtol, atol)
+        return gauss_newton.Dogleg(rtol, atol)
     if name == "bfgs":
         return optx.BFGS(rtol, atol)
     if name == "adam":
