@@ -37,8 +37,10 @@ import numpy as np
 
 import afhfit
 from afhfit.fit.report import appearance_error
+from afhfit.fit.residuals import box_downsample, coarse_mask
 from afhfit.io.images import read_reference
 from afhfit.io.presets import Preset
+from afhfit.render import prepare_scene
 from afhfit.scene import scene_from_dict
 from afhfit.reference.fibre import research_controls
 from afhfit.shading.research import params_from_values
@@ -47,6 +49,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 SETS = {"userstudy": "configs/userstudy.toml", "brown": "configs/brown.toml"}
 COVERED = 0.5
+# hair counts toward the light (a 4x4 block's coverage-weighted mean) that split rung 3's
+# multiple scattering by depth: where Dual Scattering's shape in the count goes wrong
+COUNT_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, np.inf)
 
 
 def research_preset(bsdf: dict) -> Preset:
@@ -84,6 +89,39 @@ def compare(render_rgb: np.ndarray, reference_rgb: np.ndarray, mask: np.ndarray)
     return {"ratio": ratio, **appearance_error(render_rgb, reference_rgb, mask)}
 
 
+def block_counts(prepared, light: int) -> np.ndarray:
+    """(H/4, W/4): the coverage-weighted mean hair count toward light ``light`` of each 4x4 block."""
+    pixel, weight = np.asarray(prepared.pixel), np.asarray(prepared.weight, np.float64)
+    count = np.asarray(prepared.geometry.hair_count)[:, light]
+    size = prepared.height * prepared.width
+    per_pixel = np.stack([np.bincount(pixel, weight * count, size), np.bincount(pixel, weight, size)], -1)
+    sums = box_downsample(per_pixel.reshape(prepared.height, prepared.width, 2), 4)
+    return sums[..., 0] / np.maximum(sums[..., 1], 1e-30)
+
+
+def multiple_by_depth(ours: dict, direct: np.ndarray, full: np.ndarray, mask: np.ndarray, counts: np.ndarray) -> list[dict]:
+    """Per COUNT_EDGES bin of ``counts`` (block_counts): afhfit / Mitsuba multiple scattering over
+    its 4x4 blocks, the bin's share of Mitsuba's multiple scattering, and what the whole image's
+    appearance error would be with Mitsuba's multiple scattering (full - direct) in place of
+    afhfit's on every block at least as deep as the bin (what getting the deep hair right buys)."""
+    multiple = full - direct
+    blocks = coarse_mask(mask, 4)
+    ours_b, reference_b = (box_downsample(np.asarray(x, np.float64), 4).sum(-1) for x in (ours["multiple"], multiple))
+    total = float(np.sum(reference_b[blocks]))
+    per_pixel = np.repeat(np.repeat(counts, 4, axis=0), 4, axis=1)[..., None]  # blocks beyond the last whole one: never replaced
+    per_pixel = np.pad(per_pixel, ((0, mask.shape[0] - per_pixel.shape[0]), (0, mask.shape[1] - per_pixel.shape[1]), (0, 0)))
+    rows = []
+    for low, high in zip(COUNT_EDGES, COUNT_EDGES[1:]):
+        inside = blocks & (counts >= low) & (counts < high)
+        mitsuba = float(np.sum(reference_b[inside]))
+        deep_right = ours["direct"] + np.where(per_pixel >= low, multiple, ours["multiple"])
+        rows.append({"counts": [low, high if np.isfinite(high) else None], "blocks": int(inside.sum()),
+                     "mitsuba_share": mitsuba / total if total > 0 else None,
+                     "ratio": float(np.sum(ours_b[inside])) / mitsuba if mitsuba > 0 else None,
+                     "appearance_if_right_from_here": appearance_error(deep_right, full, mask)["appearance_rmse"]})
+    return rows
+
+
 def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
     """Rungs 2 and 3 on one bundled set: per light, direct against ``direct/`` and the whole image
     against the full reference, with afhfit's multiple scattering against Mitsuba's full - direct."""
@@ -94,9 +132,10 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
     start = time.perf_counter()
     passes = afhfit.render_passes(scene, preset)
     seconds = time.perf_counter() - start
+    prepared = prepare_scene(scene)  # cached: the counts the passes were shaded with
     cam = scene.camera
     rows, images = {}, {}
-    for light in scene.lights:
+    for k, light in enumerate(scene.lights):
         full, alpha = read_reference(light.reference, light, cam.width, cam.height)
         direct, _ = read_reference(folder / "direct" / f"{light.name}.exr", light, cam.width, cam.height)
         ours = passes[light.name]
@@ -106,6 +145,7 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
             "direct": compare(ours["direct"], direct, mask),
             "whole": compare(whole, full, mask),
             "multiple_ratio": compare(ours["multiple"], full - direct, mask)["ratio"],
+            "multiple_by_depth": multiple_by_depth(ours, direct, full, mask, block_counts(prepared, k)),
         }
         images[light.name] = {"rung2": (direct, ours["direct"]), "rung3": (full, whole)}
     return {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}, images
@@ -185,6 +225,16 @@ def print_set(name: str, result: dict) -> None:
                  f"+-{noise['whole']['ratio']:.3f} {noise['whole']['appearance_rmse']:.4f}") if noise else ""
         print(f"{light:12s} {d['ratio']:8.3f} {d['appearance_rmse']:8.4f} {w['ratio']:8.3f} "
               f"{w['appearance_rmse']:8.4f} {row['multiple_ratio']:9.3f}{noted}")
+    if any("multiple_by_depth" in row for row in result["lights"].values()):
+        bins = next(iter(result["lights"].values()))["multiple_by_depth"]
+        heads = [f"n<{b['counts'][1]:g}" if b["counts"][1] else f"n>={b['counts'][0]:g}" for b in bins]
+        print("multiple scattering by hairs n toward the light (4x4 blocks): afhfit / Mitsuba (Mitsuba's share) "
+              "[whole image's app. err. with Mitsuba's multiple from this n on]")
+        print(f"{'light':12s} " + " ".join(f"{h:>20s}" for h in heads))
+        for light, row in result["lights"].items():
+            cells = [(f"{b['ratio']:4.2f} ({b['mitsuba_share']:4.2f}) " if b["ratio"] is not None else "- ")
+                     + f"[{b['appearance_if_right_from_here']:.3f}]" for b in row["multiple_by_depth"]]
+            print(f"{light:12s} " + " ".join(f"{c:>20s}" for c in cells))
 
 
 def figure(images: dict, rung: str, path: Path) -> None:
