@@ -17,6 +17,8 @@ Per light: the mean ratio afhfit / Mitsuba over the hair pixels (sum of RGB over
 coverage >= 0.5 in both) and the appearance error (afhfit.fit.report.appearance_error: display
 RMSE of 4x4 block means at the reference's exposure). Rungs 1-3 also give afhfit's direct and
 multiple parts apart (its render passes), and each rung draws reference | afhfit | difference.
+Rung 3 also splits the multiple scattering by the hair count toward the light (multiple_by_depth):
+where in depth Dual Scattering is too bright or too dark, and what putting that depth right buys.
 
     python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3]
 
