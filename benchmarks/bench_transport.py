@@ -42,8 +42,9 @@ from afhfit.fit.report import appearance_error
 from afhfit.fit.residuals import box_downsample, coarse_mask
 from afhfit.io.images import read_reference
 from afhfit.io.presets import Preset
-from afhfit.render import prepare_scene
+from afhfit.render import pass_images, prepare_scene, without_stats
 from afhfit.scene import scene_from_dict
+from afhfit.shading import shader_for
 from afhfit.reference.fibre import research_controls
 from afhfit.shading.research import params_from_values
 
@@ -132,9 +133,9 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
     settings = json.loads((folder / "settings.json").read_text())
     preset = research_preset(settings["bsdf"])
     start = time.perf_counter()
-    passes = afhfit.render_passes(scene, preset)
+    prepared = prepare_scene(scene)  # once: the passes are shaded with its counts, which split rung 3
+    passes = pass_images(shader_for(preset.shader, preset.params), preset.params, without_stats(prepared))
     seconds = time.perf_counter() - start
-    prepared = prepare_scene(scene)  # cached: the counts the passes were shaded with
     cam = scene.camera
     rows, images = {}, {}
     for k, light in enumerate(scene.lights):

@@ -23,11 +23,16 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from optimistix._misc import cauchy_termination  # Optimistix's own termination test (pinned <0.2)
 
 
 def linearise(fn, y, args, tags: frozenset) -> tuple[optx.FunctionInfo.ResidualJac, Any]:
     """r(y) with its Jacobian materialised, from one forward-mode pass (a custom JVP that forms J
-    at once, as residuals.value does, forms it once for all n tangents), and fn's aux."""
+    at once, as residuals.value does, forms it once for all n tangents), and fn's aux.
+
+    Not Optimistix's jax.linearize: its FunctionLinearOperator holds a jaxpr that both branches
+    of the lax.cond in ``step`` would have to share (Optimistix splices the old one in), and the
+    descents' linear solves materialise J anyway, so a materialised J is the plain choice."""
 
     def residual_and_aux(x):
         residual, aux = fn(x, args)
@@ -36,15 +41,6 @@ def linearise(fn, y, args, tags: frozenset) -> tuple[optx.FunctionInfo.ResidualJ
     jacobian, (residual, aux) = jax.jacfwd(residual_and_aux, has_aux=True)(y)
     operator = lx.PyTreeLinearOperator(jacobian, jax.eval_shape(lambda: residual), tags)
     return optx.FunctionInfo.ResidualJac(residual, operator), aux
-
-
-def small_change(rtol: float, atol: float, norm, y, y_diff, f, f_diff) -> jax.Array:
-    """Optimistix's Cauchy test: |y_diff| < atol + rtol |y| and |f_diff| < atol + rtol |f| in ``norm``."""
-
-    def scaled(diff, value):
-        return jax.tree.map(lambda d, v: jnp.abs(d) / (atol + rtol * jnp.abs(v)), diff, value)
-
-    return (norm(scaled(y_diff, y)) < 1) & (norm(scaled(f_diff, f)) < 1)
 
 
 class AcceptedPointState(eqx.Module):
@@ -89,7 +85,7 @@ class AcceptedPointLinearisation(optx.AbstractGaussNewton):
             descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
             y_diff = jax.tree.map(jnp.subtract, state.y_eval, y)
             f_diff = jax.tree.map(jnp.subtract, residual_eval, state.f_info.residual)
-            terminate = small_change(self.rtol, self.atol, self.norm, state.y_eval, y_diff, residual_eval, f_diff)
+            terminate = cauchy_termination(self.rtol, self.atol, self.norm, state.y_eval, y_diff, residual_eval, f_diff)
             return state.y_eval, f_eval_info, aux_eval, descent_state, terminate
 
         def rejected(descent_state):
