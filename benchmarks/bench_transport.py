@@ -11,7 +11,10 @@ renders. Each rung isolates one part of the transport:
   and a multiple scattering that stays as small as the path tracer's;
 - rung 2, direct light on each bundled groom (``reference_images/<set>/direct/``, max_depth 2):
   shadowing;
-- rung 3, everything (the bundled full-depth references): multiple scattering.
+- rung 3, everything (the bundled full-depth references): multiple scattering;
+- rung 4, Dual Scattering's own volume: a uniform slab of straight parallel fibres (slab_groom),
+  deep enough that little light passes through, Mitsuba at max_depth 2 and full depth. No clumps,
+  no gaps but the random ones, no curvature: where the model's assumptions hold best.
 
 Per light: the mean ratio afhfit / Mitsuba over the hair pixels (sum of RGB over pixels of
 coverage >= 0.5 in both) and the appearance error (afhfit.fit.report.appearance_error: display
@@ -20,7 +23,7 @@ multiple parts apart (its render passes), and each rung draws reference | afhfit
 Rung 3 also splits the multiple scattering by the hair count toward the light (multiple_by_depth):
 where in depth Dual Scattering is too bright or too dark, and what putting that depth right buys.
 
-    python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3]
+    python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3,4]
 
 Prints the tables, writes benchmarks/results/transport.json (the rungs and sets run replace their
 rows, the others are kept) and transport_rung<k>.png.
@@ -40,6 +43,7 @@ import numpy as np
 import afhfit
 from afhfit.fit.report import appearance_error
 from afhfit.fit.residuals import box_downsample, coarse_mask
+from afhfit.groom import load_groom
 from afhfit.io.images import read_reference
 from afhfit.io.presets import Preset
 from afhfit.render import pass_images, prepare_scene, without_stats
@@ -55,6 +59,8 @@ COVERED = 0.5
 # hair counts toward the light (a 4x4 block's coverage-weighted mean) that split rung 3's
 # multiple scattering by depth: where Dual Scattering's shape in the count goes wrong
 COUNT_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, np.inf)
+# rung 4's slab (slab_groom): in front of the default camera, which frames the wig's 3.4 x 3.7 units
+SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-1.5, 1.5), (-1.8, 0.7), 0.4, 6
 
 
 def research_preset(bsdf: dict) -> Preset:
@@ -150,16 +156,22 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
             "multiple_ratio": compare(ours["multiple"], full - direct, mask)["ratio"],
             "multiple_by_depth": multiple_by_depth(ours, direct, full, mask, block_counts(prepared, k)),
         }
-        images[light.name] = {"rung2": (direct, ours["direct"]), "rung3": (full, whole)}
+        images[light.name] = {"direct": (direct, ours["direct"]), "whole": (full, whole)}
     return {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}, images
 
 
 def sparse_scene(strands: int, diameter: float, size: int):
     """The default scene's camera and lights over a sparse wig: ``strands`` fibres of ``diameter``
     that hardly touch (rung 1), at ``size`` x ``size`` pixels, without references."""
+    return scene_with_groom({"path": "procedural:wig", "strands": strands, "diameter": diameter}, size)
+
+
+def scene_with_groom(groom_settings: dict, size: int):
+    """The default scene's camera and lights at ``size`` x ``size`` pixels over another groom,
+    without references or a cache."""
     path = ROOT / SETS["userstudy"]
     data = tomllib.loads(path.read_text())
-    data["groom"] = {"path": "procedural:wig", "strands": strands, "diameter": diameter}
+    data["groom"] = groom_settings
     data["camera"].update(width=size, height=size)
     data["render"] = {"cache": False}
     for light in data["light"]:
@@ -167,8 +179,25 @@ def sparse_scene(strands: int, diameter: float, size: int):
     return scene_from_dict(data, path)
 
 
-def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int, spp: int) -> tuple[dict, dict]:
-    """Rung 1: Mitsuba renders the sparse groom (max_depth 2 and full depth) beside afhfit's passes.
+def slab_groom(density: float, thickness: float = SLAB_THICKNESS, diameter: float = 0.004, seed: int = 0):
+    """Rung 4's groom: straight vertical fibres of ``diameter`` at uniformly random places in the
+    box SLAB_X x SLAB_Y x [-thickness, 0] facing the camera, as many as make ``density`` fibres
+    crossed per unit length of a ray across them (so a ray straight through crosses density x
+    thickness of them: 24 at the defaults, a volume as deep as Dual Scattering assumes). Fibres
+    parallel, uniform, no clumps and no gaps but the random ones: Dual Scattering's own volume."""
+    from afhfit.groom.strands import Groom
+
+    rng = np.random.default_rng(seed)
+    fibres = int(round(density * (SLAB_X[1] - SLAB_X[0]) * thickness / diameter))
+    x, z = rng.uniform(*SLAB_X, fibres), rng.uniform(-thickness, 0.0, fibres)
+    y = np.linspace(SLAB_Y[1], SLAB_Y[0], SLAB_POINTS)
+    points = np.stack([np.repeat(x, SLAB_POINTS), np.tile(y, fibres), np.repeat(z, SLAB_POINTS)], -1)
+    offsets = np.arange(0, fibres * SLAB_POINTS + 1, SLAB_POINTS, dtype=np.int64)
+    return Groom(points.astype(np.float32), np.full(len(points), diameter, np.float32), offsets)
+
+
+def ladder_on_groom(bsdf: dict, scene, groom, spp: int) -> tuple[dict, dict]:
+    """Rungs 1 and 4: Mitsuba renders ``groom`` (max_depth 2 and full depth) beside afhfit's passes.
 
     Each reference is the mean of two renders of spp / 2 samples with seeds 0 and 1, and half
     their difference is its noise: ``mitsuba_noise`` holds, per split, the relative difference of
@@ -176,14 +205,11 @@ def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int,
     half their appearance error. At 256 spp the direct references' sums differed by up to 2.5%
     between seeds under the side lights (their light is in a few bright glints), as much as the
     targets allow."""
-    from afhfit.groom import load_groom
     from afhfit.reference import render_reference
 
-    scene = sparse_scene(strands, diameter, size)
-    groom = load_groom(scene.groom)
     preset = research_preset(bsdf)
     start = time.perf_counter()
-    passes = afhfit.render_passes(scene, preset)
+    passes = pass_images(shader_for(preset.shader, preset.params), preset.params, without_stats(prepare_scene(scene, groom)))
     seconds = time.perf_counter() - start
     rows, images, mitsuba_s = {}, {}, 0.0
     for light in scene.lights:
@@ -202,9 +228,8 @@ def ladder_on_sparse_groom(bsdf: dict, strands: int, diameter: float, size: int,
             "mitsuba_multiple_share": float(np.sum((full - direct)[mask, :3]) / max(np.sum(full[mask, :3]), 1e-30)),
             "mitsuba_noise": {split: half_difference(*halves[depth], mask) for split, depth in (("direct", 2), ("whole", 32))},
         }
-        images[light.name] = {"rung1": (direct[..., :3], ours["direct"])}
-    info = {"strands": strands, "diameter": diameter, "size": size, "spp": spp, "mitsuba_s": mitsuba_s}
-    return {"lights": rows, "render_s": seconds, "groom": info, "preset": preset_values(preset)}, images
+        images[light.name] = {"direct": (direct[..., :3], ours["direct"]), "whole": (full[..., :3], whole)}
+    return {"lights": rows, "render_s": seconds, "mitsuba_s": mitsuba_s, "preset": preset_values(preset)}, images
 
 
 def half_difference(first: np.ndarray, second: np.ndarray, mask: np.ndarray) -> dict:
@@ -270,12 +295,15 @@ def figure(images: dict, rung: str, path: Path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sets", default="userstudy,brown")
-    parser.add_argument("--rungs", default="0,1,2,3")
+    parser.add_argument("--rungs", default="0,1,2,3,4")
     parser.add_argument("--fibre-samples", type=int, default=4000, help="rung 0: direction pairs")
     parser.add_argument("--sparse-strands", type=int, default=300, help="rung 1: fibres of the sparse wig")
     parser.add_argument("--sparse-diameter", type=float, default=0.02, help="rung 1: their diameter")
     parser.add_argument("--sparse-size", type=int, default=128, help="rung 1: image size")
     parser.add_argument("--sparse-spp", type=int, default=1024, help="rung 1: Mitsuba samples per pixel (two halves)")
+    parser.add_argument("--slab-density", type=float, default=60.0, help="rung 4: fibres crossed per unit length")
+    parser.add_argument("--slab-size", type=int, default=96, help="rung 4: image size")
+    parser.add_argument("--slab-spp", type=int, default=256, help="rung 4: Mitsuba samples per pixel (two halves)")
     args = parser.parse_args(argv)
     rungs = {int(r) for r in args.rungs.split(",")}
     RESULTS.mkdir(exist_ok=True)
@@ -294,17 +322,30 @@ def main(argv=None) -> int:
         for name in args.sets.split(","):
             bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
             key = f"sparse-{name}"
-            results[key], sparse_images = ladder_on_sparse_groom(bsdf, args.sparse_strands, args.sparse_diameter,
-                                                                 args.sparse_size, args.sparse_spp)
+            scene = sparse_scene(args.sparse_strands, args.sparse_diameter, args.sparse_size)
+            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(bsdf, scene, load_groom(scene.groom), args.sparse_spp)
+            results[key]["groom"] = {"strands": args.sparse_strands, "diameter": args.sparse_diameter,
+                                     "size": args.sparse_size, "spp": args.sparse_spp}
             print_set(key, results[key])
-            images.setdefault("rung1", {})[key] = sparse_images
-        figure(images["rung1"], "rung1", RESULTS / "transport_rung1.png")
+        figure(images["rung1"], "direct", RESULTS / "transport_rung1.png")
+    if 4 in rungs:
+        scene = scene_with_groom({"path": "procedural:wig"}, args.slab_size)  # the groom given below stands in for it
+        groom = slab_groom(args.slab_density)
+        for name in args.sets.split(","):
+            bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
+            key = f"slab-{name}"
+            results[key], images.setdefault("rung4", {})[key] = ladder_on_groom(bsdf, scene, groom, args.slab_spp)
+            results[key]["groom"] = {"fibres": groom.n_strands, "density": args.slab_density, "thickness": SLAB_THICKNESS,
+                                     "size": args.slab_size, "spp": args.slab_spp}
+            print_set(key, results[key])
+        figure(images["rung4"], "whole", RESULTS / "transport_rung4.png")
     if rungs & {2, 3}:
         for name in args.sets.split(","):
             results[name], images.setdefault("bundled", {})[name] = ladder_on_set(name, ROOT / SETS[name])
             print_set(name, results[name])
-        for rung in sorted(rungs & {2, 3}):
-            figure(images["bundled"], f"rung{rung}", RESULTS / f"transport_rung{rung}.png")
+        for rung, split in ((2, "direct"), (3, "whole")):
+            if rung in rungs:
+                figure(images["bundled"], split, RESULTS / f"transport_rung{rung}.png")
     stored.write_text(json.dumps(results, indent=2))
     return 0
 
