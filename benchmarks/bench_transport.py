@@ -13,8 +13,9 @@ renders. Each rung isolates one part of the transport:
   shadowing;
 - rung 3, everything (the bundled full-depth references): multiple scattering;
 - rung 4, Dual Scattering's own volume: a uniform slab of straight parallel fibres (slab_groom),
-  deep enough that little light passes through, Mitsuba at max_depth 2 and full depth. No clumps,
-  no gaps but the random ones, no curvature: where the model's assumptions hold best.
+  deep enough that little light passes through and wider than the view, under the lights that
+  reach its face (facing_slab), Mitsuba at max_depth 2 and full depth. No clumps, no gaps but the
+  random ones, no curvature, no ends: where the model's assumptions hold best.
 
 Per light: the mean ratio afhfit / Mitsuba over the hair pixels (sum of RGB over pixels of
 coverage >= 0.5 in both) and the appearance error (afhfit.fit.report.appearance_error: display
@@ -32,6 +33,7 @@ rows, the others are kept) and transport_rung<k>.png.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -59,8 +61,10 @@ COVERED = 0.5
 # hair counts toward the light (a 4x4 block's coverage-weighted mean) that split rung 3's
 # multiple scattering by depth: where Dual Scattering's shape in the count goes wrong
 COUNT_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, np.inf)
-# rung 4's slab (slab_groom): in front of the default camera, which frames the wig's 3.4 x 3.7 units
-SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-1.5, 1.5), (-1.8, 0.7), 0.4, 6
+# rung 4's slab (slab_groom): wider and taller than the default camera's view (4.8 units across at
+# the wig), so that no fibre's end or the slab's sides are in sight or lit in sight: in a slab that
+# ended in the view, the lights from above lit the fibres' round ends, which glint in every direction
+SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-3.5, 3.5), (-4.5, 3.5), 0.4, 9
 
 
 def research_preset(bsdf: dict) -> Preset:
@@ -181,7 +185,7 @@ def scene_with_groom(groom_settings: dict, size: int):
 
 def slab_groom(density: float, thickness: float = SLAB_THICKNESS, diameter: float = 0.004, seed: int = 0):
     """Rung 4's groom: straight vertical fibres of ``diameter`` at uniformly random places in the
-    box SLAB_X x SLAB_Y x [-thickness, 0] facing the camera, as many as make ``density`` fibres
+    box SLAB_X x SLAB_Y x [-thickness, 0] facing the camera and filling its view, as many as make ``density`` fibres
     crossed per unit length of a ray across them (so a ray straight through crosses density x
     thickness of them: 24 at the defaults, a volume as deep as Dual Scattering assumes). Fibres
     parallel, uniform, no clumps and no gaps but the random ones: Dual Scattering's own volume."""
@@ -194,6 +198,14 @@ def slab_groom(density: float, thickness: float = SLAB_THICKNESS, diameter: floa
     points = np.stack([np.repeat(x, SLAB_POINTS), np.tile(y, fibres), np.repeat(z, SLAB_POINTS)], -1)
     offsets = np.arange(0, fibres * SLAB_POINTS + 1, SLAB_POINTS, dtype=np.int64)
     return Groom(points.astype(np.float32), np.full(len(points), diameter, np.float32), offsets)
+
+
+def facing_slab(light) -> bool:
+    """Whether ``light`` enters the slab through the face the camera sees (its travel direction's
+    z below -0.1 of its length). The others reach the seen fibres only through the slab's 24
+    fibres (the lights from behind: nothing to measure in either renderer) or along the face."""
+    direction = np.asarray(light.direction, np.float64)
+    return direction[2] < -0.1 * np.linalg.norm(direction)
 
 
 def ladder_on_groom(bsdf: dict, scene, groom, spp: int) -> tuple[dict, dict]:
@@ -330,6 +342,7 @@ def main(argv=None) -> int:
         figure(images["rung1"], "direct", RESULTS / "transport_rung1.png")
     if 4 in rungs:
         scene = scene_with_groom({"path": "procedural:wig"}, args.slab_size)  # the groom given below stands in for it
+        scene = dataclasses.replace(scene, lights=tuple(light for light in scene.lights if facing_slab(light)))
         groom = slab_groom(args.slab_density)
         for name in args.sets.split(","):
             bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
