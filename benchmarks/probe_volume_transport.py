@@ -17,16 +17,23 @@ light scattered at least once on a voxel grid and gathers it at afhfit's visible
 - hair keeps the travel component along its axis: a fibre scatters light travelling along d into
   the cone d' . t = d . t, spread by a Gaussian of width BETA in d' . t, and around the axis as its
   own azimuthal energy E(theta_i, phi) = int S cos(theta_r) dtheta_r says (from the shader itself;
-  int E dphi = a_f + a_b, the table's). A 3D-isotropic phase function of the same energies put the
-  wig's multiple scattering at 0.2-0.3x Mitsuba's: light scattered off the cone is light the
-  camera's cone does not see;
+  int E dphi = a_f + a_b, the table's); --isotropic spreads the same energies evenly over the
+  sphere instead;
 - the first scattering is of the unscattered beam, its power removed cell by cell (cell-averaged:
   a surface cell is optically thick, 10-25 fibres, and its centre would see e^-5 of the light);
   source iteration to a relative change of 2e-3;
 - at a fragment, L = sum_k S(-d_k -> camera) cos(theta_k) I_k (4 pi / K), the renderer's convention.
 
     python benchmarks/probe_volume_transport.py [--set userstudy | --slab] [--grid 72] [--directions 96]
-        [--lights low_right,front]
+        [--lights low_right,front] [--isotropic]
+
+Measured (2026-12-24, 2-core CPU, 30-45 s a light at 72 cells): on the bundled wigs the probe's
+multiple scattering is flat in depth, as Mitsuba's is (blond, n >= 100: 0.31-1.04x Mitsuba's,
+where Dual Scattering gives 0.00-0.28x), but short near the surface, where a cell holds 10-25
+fibres and the light scatters in its first few: 0.34-0.52x over the image under the lights from
+the front and side (cone phase; isotropic 0.59-0.79x), closing slowly with the grid (blond
+low_right 0.42 / 0.50 / 0.56x at 48 / 72 / 100 cells). Not a renderer's term yet: it depends on
+the material (a fit would solve or tabulate it per iteration) and costs minutes per scene.
 
 Prints per light afhfit's and the probe's multiple scattering against Mitsuba's (full - direct),
 whole and per depth bin (bench_transport.COUNT_EDGES), the appearance error with each, and with
@@ -36,6 +43,7 @@ the probe's on the 4x4 blocks of at least --hybrid-from hairs toward the light, 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -200,8 +208,8 @@ class Volume:
 class ConePhase:
     """Energy fractions a fibre of axis t sends from travel direction d into the K bins (module docstring)."""
 
-    def __init__(self, shader, params, directions):
-        self.directions = directions
+    def __init__(self, shader, params, directions, isotropic: bool = False):
+        self.directions, self.isotropic = directions, isotropic
         _, table = shader.multiple_scattering_table(params)
         self.total = np.asarray(table.a_f + table.a_b)  # (T, 3)
         theta_i = np.linspace(-np.pi / 2, np.pi / 2, len(self.total))
@@ -213,10 +221,13 @@ class ConePhase:
         self.azimuthal = np.moveaxis(np.asarray(s) * np.cos(grid[1]), 0, -1).sum(1)  # (T, AZIMUTHS, 3), up to dtheta_r
 
     def rows(self, axis, travel) -> np.ndarray:
-        """(len(travel), K, 3): from each travel direction into each bin."""
+        """(len(travel), K, 3): from each travel direction into each bin (``isotropic``: the same
+        energies spread evenly over the bins, for comparison)."""
         along_in, along_out = travel @ axis, self.directions @ axis
         theta_i = np.arcsin(np.clip(-along_in, -1, 1))  # the inclination of the way back to the source
         row = np.clip(np.round((theta_i + np.pi / 2) / np.pi * (len(self.total) - 1)).astype(int), 0, len(self.total) - 1)
+        if self.isotropic:
+            return np.repeat(self.total[row][:, None] / len(self.directions), len(self.directions), axis=1)
         e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(axis, e1)
@@ -288,11 +299,13 @@ def main(argv=None) -> int:
     parser.add_argument("--directions", type=int, default=96)
     parser.add_argument("--lights", default=None, help="comma-separated (default: all)")
     parser.add_argument("--spp", type=int, default=256, help="--slab: Mitsuba's samples per pixel")
+    parser.add_argument("--isotropic", action="store_true", help="scatter evenly over the sphere instead of along the fibres' cones")
     parser.add_argument("--hybrid-from", type=float, default=10.0, help="count from which the probe's multiple scattering stands in for afhfit's")
     args = parser.parse_args(argv)
     bsdf = json.loads((bt.ROOT / "reference_images" / args.set / "settings.json").read_text())["bsdf"]
     if args.slab:
         scene, groom = bt.scene_with_groom({"path": "procedural:wig"}, 96), bt.slab_groom(60.0)
+        scene = dataclasses.replace(scene, lights=tuple(light for light in scene.lights if bt.facing_slab(light)))
     else:
         scene = afhfit.load_scene(bt.ROOT / bt.SETS[args.set])
         groom = load_groom(scene.groom)
@@ -307,7 +320,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     volume = Volume(groom, args.grid)
     directions = fibonacci_sphere(args.directions)
-    phase = ConePhase(shader, preset.params, directions)
+    phase = ConePhase(shader, preset.params, directions, args.isotropic)
     tangent, camera = fragments.tangent.astype(np.float64), direction_to_camera(scene.camera, fragments.position)
     s_cos = jax.jit(lambda a, b, c: shader.single_scattering(preset.params, geometry(a, b, c, 0.0, 0.5)) * jnp.cos(a))
 
