@@ -185,10 +185,10 @@ def scene_with_groom(groom_settings: dict, size: int):
 
 def slab_groom(density: float, thickness: float = SLAB_THICKNESS, diameter: float = 0.004, seed: int = 0):
     """Rung 4's groom: straight vertical fibres of ``diameter`` at uniformly random places in the
-    box SLAB_X x SLAB_Y x [-thickness, 0] facing the camera and filling its view, as many as make ``density`` fibres
-    crossed per unit length of a ray across them (so a ray straight through crosses density x
-    thickness of them: 24 at the defaults, a volume as deep as Dual Scattering assumes). Fibres
-    parallel, uniform, no clumps and no gaps but the random ones: Dual Scattering's own volume."""
+    box SLAB_X x SLAB_Y x [-thickness, 0] facing the camera and filling its view, as many as make
+    ``density`` fibres crossed per unit length of a ray across them (a ray straight through
+    crosses density x thickness of them: 24 at the defaults, a volume as deep as Dual Scattering
+    assumes). Parallel, uniform, no clumps and no gaps but the random ones: the model's own volume."""
     from afhfit.groom.strands import Groom
 
     rng = np.random.default_rng(seed)
@@ -277,8 +277,9 @@ def print_set(name: str, result: dict) -> None:
             print(f"{light:12s} " + " ".join(f"{c:>20s}" for c in cells))
 
 
-def figure(images: dict, rung: str, path: Path) -> None:
-    """Per light a row: Mitsuba | afhfit | difference, at the reference's display exposure."""
+def figure(images: dict, split: str, path: Path) -> None:
+    """Per light a row: Mitsuba | afhfit | difference of the ``split`` ("direct" or "whole"), at
+    the reference's display exposure."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -286,7 +287,7 @@ def figure(images: dict, rung: str, path: Path) -> None:
 
     from afhfit.fit.report import display, display_exposure
 
-    rows = [(f"{s}/{light}", *pair[rung]) for s, per_light in images.items() for light, pair in per_light.items()]
+    rows = [(f"{s}/{light}", *pair[split]) for s, per_light in images.items() for light, pair in per_light.items()]
     fig, axes = plt.subplots(len(rows), 3, figsize=(7.5, 2.5 * len(rows)), squeeze=False)
     for (label, reference, ours), ax in zip(rows, axes):
         exposure = display_exposure(reference, reference.max(axis=-1) > 0)

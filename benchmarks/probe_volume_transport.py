@@ -31,9 +31,11 @@ Measured (2026-12-24, 2-core CPU, 30-45 s a light at 72 cells): on the bundled w
 multiple scattering is flat in depth, as Mitsuba's is (blond, n >= 100: 0.31-1.04x Mitsuba's,
 where Dual Scattering gives 0.00-0.28x), but short near the surface, where a cell holds 10-25
 fibres and the light scatters in its first few: 0.34-0.52x over the image under the lights from
-the front and side (cone phase; isotropic 0.59-0.79x), closing slowly with the grid (blond
-low_right 0.42 / 0.50 / 0.56x at 48 / 72 / 100 cells). Not a renderer's term yet: it depends on
-the material (a fit would solve or tabulate it per iteration) and costs minutes per scene.
+the front and side (--isotropic: 0.79x under front, 0.59x under low_right), closing slowly with
+the grid (blond low_right 0.50 / 0.56x at 72 / 100 cells). Not a renderer's term yet: it depends
+on the material (a fit would solve or tabulate it per iteration) and costs minutes per scene.
+Known simplifications: the cone's Gaussian is in d' . t, not in angle, so it spreads light nearly
+along the fibres over a wider angle than the lobes do; no cuticle tilt; one mean axis per voxel.
 
 Prints per light afhfit's and the probe's multiple scattering against Mitsuba's (full - direct),
 whole and per depth bin (bench_transport.COUNT_EDGES), the appearance error with each, and with
@@ -59,7 +61,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 import bench_transport as bt  # noqa: E402
 
 import afhfit  # noqa: E402
-
 from afhfit.fit.report import appearance_error  # noqa: E402
 from afhfit.fit.residuals import box_downsample, coarse_mask  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
