@@ -62,8 +62,8 @@ COVERED = 0.5
 # multiple scattering by depth: where Dual Scattering's shape in the count goes wrong
 COUNT_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, np.inf)
 # rung 4's slab (slab_groom): wider and taller than the default camera's view (4.8 units across at
-# the wig), so that no fibre's end or the slab's sides are in sight or lit in sight: in a slab that
-# ended in the view, the lights from above lit the fibres' round ends, which glint in every direction
+# the wig), so that no fibre's end or the slab's sides are in sight: in a slab that ended in the
+# view, the lights from behind and beside reached the seen fibres only along its edges
 SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-3.5, 3.5), (-4.5, 3.5), 0.4, 9
 
 
