@@ -95,6 +95,11 @@ def fibre_function_rung(bsdf: dict, samples: int, seed: int = 0) -> dict:
             "within_2_percent": float(np.mean(np.abs(ratio - 1) <= 0.02)), "mitsuba_s": mitsuba_s, "afhfit_s": afhfit_s}
 
 
+def research_passes(preset: Preset, prepared) -> dict:
+    """afhfit's render passes (afhfit.render_passes) of ``preset`` over an already prepared scene."""
+    return pass_images(shader_for(preset.shader, preset.params), preset.params, without_stats(prepared))
+
+
 def compare(render_rgb: np.ndarray, reference_rgb: np.ndarray, mask: np.ndarray) -> dict:
     """Mean ratio over the hair and the appearance error of one image against its reference."""
     total = float(np.sum(reference_rgb[mask]))
@@ -144,7 +149,7 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
     preset = research_preset(settings["bsdf"])
     start = time.perf_counter()
     prepared = prepare_scene(scene)  # once: the passes are shaded with its counts, which split rung 3
-    passes = pass_images(shader_for(preset.shader, preset.params), preset.params, without_stats(prepared))
+    passes = research_passes(preset, prepared)
     seconds = time.perf_counter() - start
     cam = scene.camera
     rows, images = {}, {}
@@ -162,12 +167,6 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
         }
         images[light.name] = {"direct": (direct, ours["direct"]), "whole": (full, whole)}
     return {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}, images
-
-
-def sparse_scene(strands: int, diameter: float, size: int):
-    """The default scene's camera and lights over a sparse wig: ``strands`` fibres of ``diameter``
-    that hardly touch (rung 1), at ``size`` x ``size`` pixels, without references."""
-    return scene_with_groom({"path": "procedural:wig", "strands": strands, "diameter": diameter}, size)
 
 
 def scene_with_groom(groom_settings: dict, size: int):
@@ -208,6 +207,13 @@ def facing_slab(light) -> bool:
     return direction[2] < -0.1 * np.linalg.norm(direction)
 
 
+def slab_scene(size: int, density: float):
+    """(scene, groom) of rung 4: the default camera at ``size`` x ``size`` pixels and the lights
+    facing the slab, over slab_groom(density) (the scene's own groom setting is not read)."""
+    scene = scene_with_groom({"path": "procedural:wig"}, size)
+    return dataclasses.replace(scene, lights=tuple(light for light in scene.lights if facing_slab(light))), slab_groom(density)
+
+
 def ladder_on_groom(bsdf: dict, scene, groom, spp: int) -> tuple[dict, dict]:
     """Rungs 1 and 4: Mitsuba renders ``groom`` (max_depth 2 and full depth) beside afhfit's passes.
 
@@ -221,7 +227,7 @@ def ladder_on_groom(bsdf: dict, scene, groom, spp: int) -> tuple[dict, dict]:
 
     preset = research_preset(bsdf)
     start = time.perf_counter()
-    passes = pass_images(shader_for(preset.shader, preset.params), preset.params, without_stats(prepare_scene(scene, groom)))
+    passes = research_passes(preset, prepare_scene(scene, groom))
     seconds = time.perf_counter() - start
     rows, images, mitsuba_s = {}, {}, 0.0
     for light in scene.lights:
@@ -332,19 +338,20 @@ def main(argv=None) -> int:
                   f"max {row['ratio_max']:.4f}, {100 * row['within_2_percent']:.1f}% within 2% "
                   f"(Mitsuba {row['mitsuba_s']:.1f} s, afhfit {row['afhfit_s']:.1f} s)")
     if 1 in rungs:
+        # a sparse wig: fibres that hardly touch
+        scene = scene_with_groom({"path": "procedural:wig", "strands": args.sparse_strands, "diameter": args.sparse_diameter},
+                                 args.sparse_size)
+        groom = load_groom(scene.groom)
         for name in args.sets.split(","):
             bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
             key = f"sparse-{name}"
-            scene = sparse_scene(args.sparse_strands, args.sparse_diameter, args.sparse_size)
-            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(bsdf, scene, load_groom(scene.groom), args.sparse_spp)
+            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(bsdf, scene, groom, args.sparse_spp)
             results[key]["groom"] = {"strands": args.sparse_strands, "diameter": args.sparse_diameter,
                                      "size": args.sparse_size, "spp": args.sparse_spp}
             print_set(key, results[key])
         figure(images["rung1"], "direct", RESULTS / "transport_rung1.png")
     if 4 in rungs:
-        scene = scene_with_groom({"path": "procedural:wig"}, args.slab_size)  # the groom given below stands in for it
-        scene = dataclasses.replace(scene, lights=tuple(light for light in scene.lights if facing_slab(light)))
-        groom = slab_groom(args.slab_density)
+        scene, groom = slab_scene(args.slab_size, args.slab_density)
         for name in args.sets.split(","):
             bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
             key = f"slab-{name}"

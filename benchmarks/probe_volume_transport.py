@@ -45,7 +45,6 @@ the probe's on the 4x4 blocks of at least --hybrid-from hairs toward the light, 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -53,7 +52,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numba
 import numpy as np
 
@@ -65,10 +63,11 @@ from afhfit.fit.report import appearance_error  # noqa: E402
 from afhfit.fit.residuals import box_downsample, coarse_mask  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
 from afhfit.io.images import read_reference  # noqa: E402
-from afhfit.render import pass_images, prepare_scene, without_stats  # noqa: E402
+from afhfit.render import prepare_scene  # noqa: E402
 from afhfit.render.camera import direction_to_camera  # noqa: E402
 from afhfit.render.fragments import visible_fragments  # noqa: E402
-from afhfit.shading import geometry, shader_for  # noqa: E402
+from afhfit.render.geometry import shading_geometry  # noqa: E402
+from afhfit.shading import shader_for  # noqa: E402
 
 BETA = 0.3  # the cone's spread in d' . t per scattering (the lobes' longitudinal widths, about)
 AXES = 48  # fibre axes a voxel's mean axis is rounded to (one phase matrix each; 400 changed nothing)
@@ -209,17 +208,16 @@ class Volume:
 class ConePhase:
     """Energy fractions a fibre of axis t sends from travel direction d into the K bins (module docstring)."""
 
-    def __init__(self, shader, params, directions, isotropic: bool = False):
+    def __init__(self, preset, shader, directions, isotropic: bool = False):
         self.directions, self.isotropic = directions, isotropic
-        _, table = shader.multiple_scattering_table(params)
+        _, table = shader.multiple_scattering_table(preset.params)
         self.total = np.asarray(table.a_f + table.a_b)  # (T, 3)
         theta_i = np.linspace(-np.pi / 2, np.pi / 2, len(self.total))
         theta_r = np.linspace(-np.pi / 2, np.pi / 2, 97)[1:-1]
         phi = (np.arange(AZIMUTHS) + 0.5) / AZIMUTHS * 2 * np.pi - np.pi
         grid = np.meshgrid(theta_i, theta_r, phi, indexing="ij")
-        s = jax.jit(lambda a, b, c: shader.single_scattering(params, geometry(a, b, c, 0.0, 0.5)))(
-            *(jnp.asarray(x, jnp.float32) for x in grid))
-        self.azimuthal = np.moveaxis(np.asarray(s) * np.cos(grid[1]), 0, -1).sum(1)  # (T, AZIMUTHS, 3), up to dtheta_r
+        s = np.asarray(afhfit.scattering(preset, *grid))  # (T, R, AZIMUTHS, 3)
+        self.azimuthal = (s * np.cos(grid[1])[..., None]).sum(1)  # (T, AZIMUTHS, 3), up to dtheta_r
 
     def rows(self, axis, travel) -> np.ndarray:
         """(len(travel), K, 3): from each travel direction into each bin (``isotropic``: the same
@@ -305,8 +303,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     bsdf = json.loads((bt.ROOT / "reference_images" / args.set / "settings.json").read_text())["bsdf"]
     if args.slab:
-        scene, groom = bt.scene_with_groom({"path": "procedural:wig"}, 96), bt.slab_groom(60.0)
-        scene = dataclasses.replace(scene, lights=tuple(light for light in scene.lights if bt.facing_slab(light)))
+        scene, groom = bt.slab_scene(96, 60.0)
     else:
         scene = afhfit.load_scene(bt.ROOT / bt.SETS[args.set])
         groom = load_groom(scene.groom)
@@ -314,25 +311,19 @@ def main(argv=None) -> int:
     preset = bt.research_preset(bsdf)
     shader = shader_for(preset.shader, preset.params)
     prepared = prepare_scene(scene, groom)
-    passes = pass_images(shader, preset.params, without_stats(prepared))
+    passes = bt.research_passes(preset, prepared)
     fragments = visible_fragments(scene.camera, groom, scene.render.antialias, scene.render.min_weight)
     truth = references(args, scene, groom, bsdf)
 
     start = time.perf_counter()
     volume = Volume(groom, args.grid)
     directions = fibonacci_sphere(args.directions)
-    phase = ConePhase(shader, preset.params, directions, args.isotropic)
-    tangent, camera = fragments.tangent.astype(np.float64), direction_to_camera(scene.camera, fragments.position)
-    s_cos = jax.jit(lambda a, b, c: shader.single_scattering(preset.params, geometry(a, b, c, 0.0, 0.5)) * jnp.cos(a))
-
-    def angles(toward):  # theta_i, theta_r, phi (render/geometry.py) of light from ``toward`` at every fragment
-        light_along, camera_along = tangent @ toward, np.sum(camera * tangent, -1)
-        light_perp = toward[None] - light_along[:, None] * tangent
-        camera_perp = camera - camera_along[:, None] * tangent
-        return (np.arctan2(light_along, np.linalg.norm(light_perp, axis=-1)), np.arctan2(camera_along, np.linalg.norm(camera_perp, axis=-1)),
-                np.arctan2(np.sum(tangent * np.cross(light_perp, camera_perp), -1), np.sum(light_perp * camera_perp, -1)))
-
-    gather = np.stack([np.asarray(s_cos(*(jnp.asarray(a, jnp.float32) for a in angles(-d)))) for d in directions])
+    phase = ConePhase(preset, shader, directions, args.isotropic)
+    camera = direction_to_camera(scene.camera, fragments.position)
+    s_cos = jax.jit(lambda g: shader.single_scattering(preset.params, g)[..., 0] * g.cos_theta_i[:, 0])  # the renderer's S cos(theta_i)
+    none = np.zeros((len(fragments.weight), 1), np.float32)  # no fibres in the way: the bin's light arrives whole
+    gather = np.stack([np.asarray(s_cos(shading_geometry(fragments.tangent, camera, -d[None], none, none, fragments.strand_id)))
+                       for d in directions])  # (K, 3, F)
     print(f"grid {volume.shape} (h {volume.h:.4f}, alignment {volume.alignment:.3f}), {len(directions)} directions, "
           f"phase and gather {time.perf_counter() - start:.0f} s")
     size = scene.camera.height * scene.camera.width
