@@ -44,7 +44,8 @@ CELLS_THETA, CELLS_PHI = 180, 360  # theta_r, phi cells of 1 degree
 INCLINATIONS = 181  # theta_i from -90 to 90 degrees, 1 degree apart (nearest)
 CELL = (math.pi / CELLS_THETA) * (2 * math.pi / CELLS_PHI)
 SURVIVAL = 0.05  # Russian roulette below this weight
-WINDOWS = ("straight", "window", "actual")  # forward-only light from the light's azimuth / spread over pi / as it came
+# forward-only light seen from the light's azimuth / spread over pi about it / at the light's inclination / as it came
+WINDOWS = ("straight", "window", "on_cone", "actual")
 
 
 def fibre_table(preset) -> np.ndarray:
@@ -109,6 +110,12 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
     albedo = total.sum(-1)
     cdf = np.cumsum(total, axis=1) / np.maximum(albedo[:, None], 1e-30)
     cells = cdf.shape[1]
+    # On the cone a photon keeps theta, so it keeps the h-averaged attenuation A, int S cos(theta_i)
+    # domega_r, not int S cos(theta_r) domega_r = A <cos theta_r> / cos theta_i (> A toward grazing,
+    # where the lobe leans toward the normal plane: kept at theta, the weights would grow without bound).
+    theta_cells = (np.arange(CELLS_THETA) + 0.5) * math.pi / CELLS_THETA - math.pi / 2
+    cos_inclination = np.cos(np.radians(np.linspace(-90, 90, INCLINATIONS)).clip(-1.5699, 1.5699))
+    cone_albedo = (total.reshape(INCLINATIONS, CELLS_THETA, CELLS_PHI) / np.cos(theta_cells)[:, None]).sum((1, 2)) * cos_inclination
     stacked = (cdf + np.arange(INCLINATIONS)[:, None]).ravel()  # each row's CDF offset by its index: one sorted array
     light_rate = sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])  # hairs per unit depth
     phi_light = math.atan2(-light_direction[0], -light_direction[2])
@@ -143,10 +150,12 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
                 for key, spread in (("straight", 0.0), ("window", math.pi / 2)):
                     phi_in = phi_light + rng.uniform(-spread, spread, size=len(z))
                     np.add.at(out.windows[key], depth_bin[forward], seen_from(theta_i, phi_in, theta_c, phi_c, to_camera)[1][forward])
+                theta_light = np.full(len(z), angles(-light_direction)[0])
+                np.add.at(out.windows["on_cone"], depth_bin[forward], seen_from(theta_light, phi_i, theta_c, phi_c, to_camera)[1][forward])
                 np.add.at(out.windows["actual"], depth_bin[forward], seen[forward])
         # scatter: a cell by the row's channel sum, each channel weighted by its share
         cell = np.clip(np.searchsorted(stacked, row + rng.uniform(size=len(z))) - row * cells, 0, cells - 1)
-        weight = weight * (flat[row, cell] / np.maximum(total[row, cell], 1e-30)[:, None]) * albedo[row][:, None]
+        weight = weight * (flat[row, cell] / np.maximum(total[row, cell], 1e-30)[:, None]) * (cone_albedo if on_cone else albedo)[row][:, None]
         t, p = np.divmod(cell, CELLS_PHI)
         theta_o = -theta_i if on_cone else (t + rng.uniform(size=len(t))) * math.pi / CELLS_THETA - math.pi / 2
         phi = (p + rng.uniform(size=len(t))) * 2 * math.pi / CELLS_PHI - math.pi
@@ -206,7 +215,7 @@ def main(argv=None) -> int:
               f"\n    never turned      {' '.join(f'{v:.5f}' for v in row['never_turned_by_depth'])}")
         if args.window_test:
             actual = out.windows["actual"].mean(-1)
-            for key in ("straight", "window"):
+            for key in ("straight", "window", "on_cone"):
                 row[f"{key}_over_actual"] = (out.windows[key].mean(-1) / np.maximum(actual, 1e-30)).tolist()
                 print(f"    forward-only seen from {key:8s} / as it came: "
                       + " ".join(f"{v:.2f}" for v in row[f"{key}_over_actual"][:3]))
