@@ -4,6 +4,9 @@
     python reference_images/make_references.py render configs/userstudy.toml --hair blond \\
         --spp 1024 --max-depth 32 --seed 0 --out reference_images/userstudy --noise-light front
 
+    # two renders of other seeds averaged, weighted by their samples (and their noise measured)
+    python reference_images/make_references.py merge reference_images/userstudy /tmp/seed1 --out reference_images/userstudy
+
     # the same images as photographs: over a backdrop, camera gains, sensor noise, clipped at
     # full scale, 8-bit sRGB JPEG without alpha, and a matte (configs/photo.toml fits them)
     python reference_images/make_references.py photo reference_images/brown --out reference_images/photo \
@@ -53,6 +56,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     render.add_argument("--height", type=int, help="override the camera's height")
     render.add_argument("--variant", help="Mitsuba variant (default: llvm_ad_rgb if it runs, else scalar_rgb)")
     render.add_argument("--noise-light", help="render this light a second time (seed + 1) to measure the noise")
+
+    merge = commands.add_parser("merge", help="average two folders of renders of the same scene, weighted by their samples")
+    merge.add_argument("first", type=Path, help="folder holding <light>.exr and settings.json")
+    merge.add_argument("second", type=Path, help="another such folder: same scene, hair, depth and size, another seed")
+    merge.add_argument("--out", type=Path, required=True, help="folder for the merged <light>.exr and settings (may be FIRST)")
 
     photo = commands.add_parser("photo", help="turn a folder of reference EXRs into photograph-like JPEGs and a matte")
     photo.add_argument("source", type=Path, help="folder holding <light>.exr")
@@ -230,6 +238,66 @@ def render_command(args: argparse.Namespace) -> dict:
     return settings
 
 
+MERGED_MUST_AGREE = ("scene_name", "bsdf", "max_depth", "width", "height", "groom")
+
+
+def merge_command(args) -> dict:
+    """Average the renders of two folders, light by light, weighted by their samples per pixel:
+    an image of spp_1 + spp_2 samples. Their difference measures the noise: with each render's
+    variance c / spp, the appearance error between them (fit/report.py's, at the first's
+    exposure) is sqrt(c (1/spp_1 + 1/spp_2)), so the merged image's own is
+    sqrt(c / (spp_1 + spp_2)), recorded per light in settings.json."""
+    from afhfit.fit.report import appearance_error
+
+    first, second = (json.loads((folder / "settings.json").read_text()) if (folder / "settings.json").exists() else None
+                     for folder in (args.first, args.second))
+    for folder, settings in ((args.first, first), (args.second, second)):
+        if settings is None:
+            raise InputError(f"{folder / 'settings.json'}: missing (not a folder of renders)")
+    for key in MERGED_MUST_AGREE:
+        if first.get(key) != second.get(key):
+            raise InputError(f"{args.second / 'settings.json'}: {key} differs from {args.first / 'settings.json'}'s: not renders of the same image")
+    if first.get("seed") == second.get("seed"):
+        raise InputError(f"{args.second / 'settings.json'}: seed {second.get('seed')} is the first's too: the same samples twice")
+    lights = list(first["lights"])
+    if sorted(lights) != sorted(second["lights"]):
+        raise InputError(f"{args.second / 'settings.json'}: lights {sorted(second['lights'])}, the first's are {sorted(lights)}")
+    spp_1, spp_2 = first["spp"], second["spp"]
+    images = {}
+    merged = {**first, "spp": spp_1 + spp_2, "seed": sorted({*np.atleast_1d(first["seed"]).tolist(), *np.atleast_1d(second["seed"]).tolist()}),
+              "merged_from": [{"folder": str(f), "spp": s["spp"], "seed": s["seed"], "date": s.get("date")}
+                              for f, s in ((args.first, first), (args.second, second))],
+              "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "lights": {}}
+    merged.pop("noise", None)  # measured on the first's samples only
+    for name in lights:
+        one, two = (read_rgba(folder / f"{name}.exr") for folder in (args.first, args.second))
+        if one.shape != two.shape:
+            raise InputError(f"{args.second / (name + '.exr')}: {two.shape[1]}x{two.shape[0]}, the first's is {one.shape[1]}x{one.shape[0]}")
+        images[name] = (spp_1 * one + spp_2 * two) / (spp_1 + spp_2)
+        mask = (one[..., 3] > 0.5) & (two[..., 3] > 0.5)
+        between = appearance_error(two[..., :3], one[..., :3], mask)["appearance_rmse"]
+        per_sample = between**2 / (1.0 / spp_1 + 1.0 / spp_2)
+        merged["lights"][name] = {
+            **first["lights"][name],
+            "seconds_wall": round(first["lights"][name]["seconds_wall"] + second["lights"][name]["seconds_wall"], 1),
+            "seconds_cpu": round(first["lights"][name]["seconds_cpu"] + second["lights"][name]["seconds_cpu"], 1),
+            **hair_statistics(images[name]),
+            "noise": {"appearance_rmse_between": round(between, 5),
+                      "appearance_rmse_merged": round(float(np.sqrt(per_sample / (spp_1 + spp_2))), 5),
+                      "relative_rmse_between_by_block_size": noise_by_scale(one, two)},
+        }
+        print(f"{name}: appearance error between the two {between:.4f}, the merged image's own about "
+              f"{merged['lights'][name]['noise']['appearance_rmse_merged']:.4f}", flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, image in images.items():  # only once every light has been read and checked
+        write_exr(args.out / f"{name}.exr", image)
+    partial = (args.out / "settings.json").with_suffix(".partial")
+    partial.write_text(json.dumps(merged, indent=2) + "\n")
+    os.replace(partial, args.out / "settings.json")
+    return merged
+
+
 def merge_settings(path: Path, settings: dict) -> None:
     """Write settings.json; lights rendered in an earlier run (``--lights``) keep their entries."""
     if path.exists():
@@ -327,6 +395,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "render":
             render_command(args)
+        elif args.command == "merge":
+            merge_command(args)
         else:
             photo_command(args)
     except InputError as e:
