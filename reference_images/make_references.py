@@ -1,6 +1,6 @@
 """Make the path-traced reference images: Mitsuba 3's ``hair`` BSDF (Chiang et al. 2016).
 
-    # one EXR per light of the scene file, plus settings.json and README.md beside them
+    # one EXR per light of the scene file, plus settings.json beside them (the README.md there is written by hand)
     python reference_images/make_references.py render configs/userstudy.toml --hair blond \\
         --spp 1024 --max-depth 32 --seed 0 --out reference_images/userstudy --noise-light front
 
@@ -238,7 +238,20 @@ def render_command(args: argparse.Namespace) -> dict:
     return settings
 
 
-MERGED_MUST_AGREE = ("scene_name", "bsdf", "max_depth", "width", "height", "groom")
+MERGED_MUST_AGREE = ("scene_name", "bsdf", "max_depth", "width", "height")
+# The groom is compared by what the camera sees of it, not by its digest: the digest hashes the
+# arrays' bits, and the procedural wig generated on 2026-12-21 and on 2026-12-24 by the same code
+# hashed differently while its coverage differed by exactly the samples' noise (0.98x of it).
+COVERAGE_NOISE_LIMIT = 1.5  # squared coverage differences over their binomial expectation
+
+
+def coverage_agreement(one: np.ndarray, two: np.ndarray, spp_1: int, spp_2: int) -> float:
+    """sum (A_1 - A_2)^2 over its expectation for one coverage p per pixel, each render's A the
+    share of its samples that hit hair: sum p (1 - p) (1/spp_1 + 1/spp_2), p their weighted mean.
+    About 1 for renders of the same groom, more where any fibre moved."""
+    p = (spp_1 * one[..., 3] + spp_2 * two[..., 3]) / (spp_1 + spp_2)
+    expected = float(np.sum(p * (1.0 - p))) * (1.0 / spp_1 + 1.0 / spp_2)
+    return float(np.sum((one[..., 3] - two[..., 3]) ** 2)) / max(expected, 1e-30)
 
 
 def merge_command(args) -> dict:
@@ -254,6 +267,9 @@ def merge_command(args) -> dict:
     for folder, settings in ((args.first, first), (args.second, second)):
         if settings is None:
             raise InputError(f"{folder / 'settings.json'}: missing (not a folder of renders)")
+    groom_1, groom_2 = ({k: v for k, v in settings["groom"].items() if k != "digest"} for settings in (first, second))
+    if groom_1 != groom_2:
+        raise InputError(f"{args.second / 'settings.json'}: groom {groom_2} differs from {args.first / 'settings.json'}'s {groom_1}")
     for key in MERGED_MUST_AGREE:
         if first.get(key) != second.get(key):
             raise InputError(f"{args.second / 'settings.json'}: {key} differs from {args.first / 'settings.json'}'s: not renders of the same image")
@@ -265,7 +281,8 @@ def merge_command(args) -> dict:
     spp_1, spp_2 = first["spp"], second["spp"]
     images = {}
     merged = {**first, "spp": spp_1 + spp_2, "seed": sorted({*np.atleast_1d(first["seed"]).tolist(), *np.atleast_1d(second["seed"]).tolist()}),
-              "merged_from": [{"folder": str(f), "spp": s["spp"], "seed": s["seed"], "date": s.get("date")}
+              "merged_from": [{"folder": str(f), "spp": s["spp"], "seed": s["seed"], "date": s.get("date"),
+                               "groom_digest": s["groom"].get("digest")}
                               for f, s in ((args.first, first), (args.second, second))],
               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "lights": {}}
@@ -274,6 +291,10 @@ def merge_command(args) -> dict:
         one, two = (read_rgba(folder / f"{name}.exr") for folder in (args.first, args.second))
         if one.shape != two.shape:
             raise InputError(f"{args.second / (name + '.exr')}: {two.shape[1]}x{two.shape[0]}, the first's is {one.shape[1]}x{one.shape[0]}")
+        agreement = coverage_agreement(one, two, spp_1, spp_2)
+        if agreement > COVERAGE_NOISE_LIMIT:
+            raise InputError(f"{args.second / (name + '.exr')}: its coverage differs from the first's by {agreement:.2f}x "
+                             "the samples' noise: not the same groom")
         images[name] = (spp_1 * one + spp_2 * two) / (spp_1 + spp_2)
         mask = (one[..., 3] > 0.5) & (two[..., 3] > 0.5)
         between = appearance_error(two[..., :3], one[..., :3], mask)["appearance_rmse"]
@@ -283,7 +304,7 @@ def merge_command(args) -> dict:
             "seconds_wall": round(first["lights"][name]["seconds_wall"] + second["lights"][name]["seconds_wall"], 1),
             "seconds_cpu": round(first["lights"][name]["seconds_cpu"] + second["lights"][name]["seconds_cpu"], 1),
             **hair_statistics(images[name]),
-            "noise": {"appearance_rmse_between": round(between, 5),
+            "noise": {"appearance_rmse_between": round(between, 5), "coverage_difference_over_noise": round(agreement, 3),
                       "appearance_rmse_merged": round(float(np.sqrt(per_sample / (spp_1 + spp_2))), 5),
                       "relative_rmse_between_by_block_size": noise_by_scale(one, two)},
         }

@@ -23,24 +23,26 @@ def make_references():
 
 
 def clean_image(size=64):
-    """A smooth RGBA 'hair' image: a lit disc of coverage 1 on black."""
+    """A smooth RGBA 'hair' image: a lit disc on black, its coverage falling to 0 over its outer tenth."""
     y, x = np.mgrid[0:size, 0:size] / size
-    inside = ((x - 0.5) ** 2 + (y - 0.5) ** 2 < 0.16).astype(np.float32)
+    inside = np.clip((0.4 - np.hypot(x - 0.5, y - 0.5)) / 0.1, 0.0, 1.0).astype(np.float32)
     rgb = np.stack([0.3 + 0.2 * x, 0.2 + 0.1 * y, 0.1 + 0.05 * x * y], -1) * inside[..., None]
     return np.concatenate([rgb, inside[..., None]], -1).astype(np.float32)
 
 
-def write_renders(module, folder: Path, spp: int, seed: int, rng, overrides=None):
+def write_renders(module, folder: Path, spp: int, seed: int, rng, overrides=None, shift=0):
     """A folder as `render` leaves it: per light an EXR whose noise has variance 1/spp per sample
-    (relative, on the hair), and settings.json."""
+    (relative, on the hair) and whose coverage is each pixel's share of spp hits, its hair moved
+    ``shift`` pixels to the right, and settings.json."""
     folder.mkdir()
     settings = {"scene_name": "test", "bsdf": {"type": "hair", "eumelanin": 0.3}, "max_depth": 32, "width": 64,
-                "height": 64, "groom": {"digest": "x"}, "spp": spp, "seed": seed, "lights": {}}
+                "height": 64, "groom": {"strands": 10, "digest": str(seed)}, "spp": spp, "seed": seed, "lights": {}}
     settings.update(overrides or {})
     for name in ("front", "back"):
-        image = clean_image()
+        image = np.roll(clean_image(), shift, axis=1)
         noisy = image.copy()
         noisy[..., :3] *= 1.0 + rng.normal(0.0, 1.0 / np.sqrt(spp), image[..., :3].shape)
+        noisy[..., 3] = rng.binomial(spp, image[..., 3]) / spp
         module.write_exr(folder / f"{name}.exr", noisy)
         settings["lights"][name] = {"split": "train", "seconds_wall": 10.0, "seconds_cpu": 20.0}
     (folder / "settings.json").write_text(json.dumps(settings))
@@ -64,15 +66,18 @@ def test_merged_renders_are_the_sample_weighted_mean_and_their_noise_is_measured
         assert noise["appearance_rmse_merged"] == pytest.approx(actual, rel=0.2)
         assert noise["appearance_rmse_merged"] < noise["appearance_rmse_between"] / 2
         assert settings["lights"][name]["seconds_wall"] == 20.0
+        assert noise["coverage_difference_over_noise"] == pytest.approx(1.0, abs=0.25)  # the same hair, its digest aside
 
 
-@pytest.mark.parametrize("overrides, named", [({"bsdf": {"type": "hair", "eumelanin": 0.8}}, "bsdf"),
-                                              ({"seed": 0}, "seed 0"), ({"width": 32}, "width")])
-def test_renders_of_another_image_are_not_merged(make_references, tmp_path, capsys, overrides, named):
+@pytest.mark.parametrize("overrides, shift, named", [({"bsdf": {"type": "hair", "eumelanin": 0.8}}, 0, "bsdf"),
+                                                     ({"seed": 0}, 0, "seed 0"), ({"width": 32}, 0, "width"),
+                                                     ({"groom": {"strands": 20}}, 0, "groom"), ({}, 1, "coverage")])
+def test_renders_of_another_image_are_not_merged(make_references, tmp_path, capsys, overrides, shift, named):
+    """Other parameters, the same samples, or hair a pixel away: one line naming the file, nothing written."""
     rng = np.random.default_rng(0)
-    write_renders(make_references, tmp_path / "a", 4, 0, rng)
-    write_renders(make_references, tmp_path / "b", 4, 1, rng, overrides)
+    write_renders(make_references, tmp_path / "a", 100, 0, rng)
+    write_renders(make_references, tmp_path / "b", 100, 1, rng, overrides, shift)
     assert make_references.main(["merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m")]) == 2
     error = capsys.readouterr().err.strip()
-    assert len(error.splitlines()) == 1 and named in error and str(tmp_path / "b" / "settings.json") in error
+    assert len(error.splitlines()) == 1 and named in error and str(tmp_path / "b") in error
     assert not (tmp_path / "m").exists()
