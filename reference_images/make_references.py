@@ -273,14 +273,15 @@ def merge_command(args) -> dict:
     for key in MERGED_MUST_AGREE:
         if first.get(key) != second.get(key):
             raise InputError(f"{args.second / 'settings.json'}: {key} differs from {args.first / 'settings.json'}'s: not renders of the same image")
-    if first.get("seed") == second.get("seed"):
-        raise InputError(f"{args.second / 'settings.json'}: seed {second.get('seed')} is the first's too: the same samples twice")
+    shared = seeds(first) & seeds(second)
+    if shared:
+        raise InputError(f"{args.second / 'settings.json'}: seed {sorted(shared)[0]} is the first's too: the same samples twice")
     lights = list(first["lights"])
     if sorted(lights) != sorted(second["lights"]):
         raise InputError(f"{args.second / 'settings.json'}: lights {sorted(second['lights'])}, the first's are {sorted(lights)}")
     spp_1, spp_2 = first["spp"], second["spp"]
     images = {}
-    merged = {**first, "spp": spp_1 + spp_2, "seed": sorted({*np.atleast_1d(first["seed"]).tolist(), *np.atleast_1d(second["seed"]).tolist()}),
+    merged = {**first, "spp": spp_1 + spp_2, "seed": sorted(seeds(first) | seeds(second)),
               "merged_from": [{"folder": str(f), "spp": s["spp"], "seed": s["seed"], "date": s.get("date"),
                                "groom_digest": s["groom"].get("digest")}
                               for f, s in ((args.first, first), (args.second, second))],
@@ -313,10 +314,14 @@ def merge_command(args) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     for name, image in images.items():  # only once every light has been read and checked
         write_exr(args.out / f"{name}.exr", image)
-    partial = (args.out / "settings.json").with_suffix(".partial")
-    partial.write_text(json.dumps(merged, indent=2) + "\n")
-    os.replace(partial, args.out / "settings.json")
+    write_settings(args.out / "settings.json", merged)
     return merged
+
+
+def seeds(settings: dict) -> set:
+    """The seeds a folder's renders were made with (one, or a list once merged)."""
+    seed = settings.get("seed")
+    return set(seed) if isinstance(seed, list) else {seed}
 
 
 def merge_settings(path: Path, settings: dict) -> None:
@@ -326,6 +331,11 @@ def merge_settings(path: Path, settings: dict) -> None:
         settings["lights"] = {**old.get("lights", {}), **settings["lights"]}
         if "noise" not in settings and "noise" in old:
             settings["noise"] = old["noise"]
+    write_settings(path, settings)
+
+
+def write_settings(path: Path, settings: dict) -> None:
+    """settings.json written whole or not at all (a temporary name, then a rename)."""
     partial = path.with_suffix(".partial")
     partial.write_text(json.dumps(settings, indent=2) + "\n")
     os.replace(partial, path)

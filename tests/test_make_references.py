@@ -70,7 +70,8 @@ def test_merged_renders_are_the_sample_weighted_mean_and_their_noise_is_measured
 
 
 @pytest.mark.parametrize("overrides, shift, named", [({"bsdf": {"type": "hair", "eumelanin": 0.8}}, 0, "bsdf"),
-                                                     ({"seed": 0}, 0, "seed 0"), ({"width": 32}, 0, "width"),
+                                                     ({"seed": 0}, 0, "seed 0"), ({"seed": [0, 2]}, 0, "seed 0"),
+                                                     ({"width": 32}, 0, "width"),
                                                      ({"groom": {"strands": 20}}, 0, "groom"), ({}, 1, "coverage")])
 def test_renders_of_another_image_are_not_merged(make_references, tmp_path, capsys, overrides, shift, named):
     """Other parameters, the same samples, or hair a pixel away: one line naming the file, nothing written."""
