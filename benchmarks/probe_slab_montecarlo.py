@@ -44,6 +44,8 @@ CELLS_THETA, CELLS_PHI = 180, 360  # theta_r, phi cells of 1 degree
 INCLINATIONS = 181  # theta_i from -90 to 90 degrees, 1 degree apart (nearest)
 CELL = (math.pi / CELLS_THETA) * (2 * math.pi / CELLS_PHI)
 SURVIVAL = 0.05  # Russian roulette below this weight
+NEAR_FACE = 0.5  # hairs toward the light within which a collision counts as at the face
+DENSITY_STEP = 0.25  # hairs toward the light per bin of the forward-only light's collision density
 # forward-only light seen from the light's azimuth / spread over pi about it / at the light's inclination / as it came
 WINDOWS = ("straight", "window", "on_cone", "actual")
 
@@ -88,6 +90,12 @@ class Tallies:
     by_order: np.ndarray  # (orders, 3)
     by_depth: np.ndarray  # (depth bins, 2, 3): orders >= 2, never turned / turned before
     windows: dict  # WINDOWS -> (depth bins, 3): the forward-only light's, seen from each assumed direction
+    # collision weight per photon (not image radiance): scattered light at the face travelling out / in,
+    # the forward-only light per DENSITY_STEP of depth, and the outward light's crossings of the
+    # plane at NEAR_FACE / 2 (sum of weight x fibres crossed per fibre of the light's depth, sum of weight)
+    near_face: np.ndarray  # (2, 3)
+    forward_density: np.ndarray  # (bins, 3), per unit of the hairs toward the light
+    outward_crossings: np.ndarray  # (2, 3)
 
     @property
     def single(self):
@@ -124,14 +132,21 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
     weight = np.ones((photons, 3))
     turned = np.zeros(photons, bool)  # scattered into the back half before
     bins = len(DEPTH_EDGES) - 1
-    out = Tallies(np.zeros((orders, 3)), np.zeros((bins, 2, 3)), {key: np.zeros((bins, 3)) for key in WINDOWS})
+    out = Tallies(np.zeros((orders, 3)), np.zeros((bins, 2, 3)), {key: np.zeros((bins, 3)) for key in WINDOWS},
+                  np.zeros((2, 3)), np.zeros((int(depth * light_rate / DENSITY_STEP) + 1, 3)), np.zeros((2, 3)))
 
     def seen_from(theta_i, phi_i, theta_c, phi_c, to_camera):
         i, t, p = cell_of(theta_i, theta_c, wrapped(phi_c - phi_i))
         return i, weight * (table[i, t, p] / (np.cos(theta_c) * CELL)[:, None]) * to_camera[:, None]  # S cos(theta_c)
 
     for order in range(orders):
-        z = z + d[:, 2] * rng.exponential(size=len(z)) / (sigma * np.sqrt(np.maximum(1 - d[:, 1] ** 2, 1e-12)))
+        rate = sigma * np.sqrt(np.maximum(1 - d[:, 1] ** 2, 1e-12))
+        start, z = z, z + d[:, 2] * rng.exponential(size=len(z)) / rate
+        if order:
+            plane = -NEAR_FACE / 2 / light_rate
+            crossing = (d[:, 2] > 0) & (start < plane) & (z > plane)
+            crossed = rate / np.abs(d[:, 2]) / light_rate  # fibres per fibre of the light's depth
+            out.outward_crossings += [(weight[crossing] * crossed[crossing, None]).sum(0), weight[crossing].sum(0)]
         inside = (z < 0) & (z > -depth)
         d, z, weight, turned = d[inside], z[inside], weight[inside], turned[inside]
         if not len(z):
@@ -143,6 +158,10 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
         row, seen = seen_from(theta_i, phi_i, theta_c, phi_c, to_camera)
         out.by_order[order] = seen.sum(0)
         if order:
+            hairs = -z * light_rate
+            near = hairs < NEAR_FACE
+            out.near_face += [weight[near & (d[:, 2] > 0)].sum(0), weight[near & (d[:, 2] < 0)].sum(0)]
+            np.add.at(out.forward_density, (hairs[~turned] / DENSITY_STEP).astype(np.int64), weight[~turned] / DENSITY_STEP)
             depth_bin = np.searchsorted(DEPTH_EDGES, -z * light_rate, side="right") - 1
             np.add.at(out.by_depth, (depth_bin, turned.astype(np.int64)), seen)
             if window_test:
@@ -168,6 +187,8 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
     scale = abs(light_direction[2]) * irradiance / photons  # photons stand for the flux through the face
     out.by_order *= scale
     out.by_depth *= scale
+    out.near_face /= photons
+    out.forward_density /= photons
     for key in WINDOWS:
         out.windows[key] *= scale
     return out
@@ -219,9 +240,40 @@ def main(argv=None) -> int:
                 row[f"{key}_over_actual"] = (out.windows[key].mean(-1) / np.maximum(actual, 1e-30)).tolist()
                 print(f"    forward-only seen from {key:8s} / as it came: "
                       + " ".join(f"{v:.2f}" for v in row[f"{key}_over_actual"][:3]))
+        row.update(against_dual_scattering(out, bsdf, np.asarray(light.direction, np.float64), args.density))
+        print(f"    at the face, out / in (per unscattered collision): {np.round(row['face_out'], 3)} / "
+              f"{np.round(row['face_in'], 3)}; A_b / t {np.round(row['A_b_over_t'], 3)}; the outward light "
+              f"crosses {np.round(row['outward_crossings_per_fibre'], 2)} fibres per fibre of depth\n"
+              "    forward-only collision density / T_f's Poisson average at n "
+              + ", ".join(f"{n:g}: {np.round(r, 2)}" for n, r in zip(row["forward_density_at"], row["forward_density_over_T_f"])))
     if args.out:
         args.out.write_text(json.dumps(rows, indent=2))
     return 0
+
+
+def against_dual_scattering(out: Tallies, bsdf: dict, light_direction, sigma) -> dict:
+    """The walk's collision densities beside the Dual Scattering quantities that stand for them, per
+    channel, at the light's inclination: the light coming back out at the face against A_b / t
+    (what A_b returns before the point's own fibre passes it on, with m = the slab's depth in the
+    light's hairs), and the forward-only light against T_f's Poisson average
+    exp(-n (1 - a_f)) - exp(-n)."""
+    import jax.numpy as jnp
+
+    import afhfit.shading.dual_scattering as ds
+    from afhfit.shading.research import lobe_energies
+
+    at = ds.lookup(ds.dual_scattering_table(lobe_energies(research_preset(bsdf).params)), jnp.asarray(angles(-light_direction)[0]))
+    light_rate = sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])
+    a_b_over_t = np.asarray(ds.attenuation_behind(at, jnp.asarray(SLAB_THICKNESS * light_rate))) / np.asarray(at.volume.passed)
+    unscattered = 1.0 - math.exp(-NEAR_FACE)  # collisions within NEAR_FACE per photon before any scattering
+    at_n = [b for b in (1, 8, 16, 30, 50) if b < len(out.forward_density)]
+    n = (np.asarray(at_n) + 0.5) * DENSITY_STEP
+    a_f = np.asarray(at.a_f)
+    poisson = np.exp(-n[:, None] * (1 - a_f)) - np.exp(-n)[:, None]
+    return {"face_out": (out.near_face[0] / unscattered).tolist(), "face_in": (out.near_face[1] / unscattered).tolist(),
+            "A_b_over_t": a_b_over_t.tolist(),
+            "outward_crossings_per_fibre": (out.outward_crossings[0] / np.maximum(out.outward_crossings[1], 1e-30)).tolist(),
+            "forward_density_at": n.tolist(), "forward_density_over_T_f": (out.forward_density[at_n] / poisson).tolist()}
 
 
 if __name__ == "__main__":
