@@ -19,6 +19,11 @@ light's directions): a collision scatters into domega_r the share S cos(theta_r)
 crossing rates' cosines cancelling). S is tabulated on 1-degree cells of (theta_i, theta_r, phi),
 constant in each, sampled by its channel sum with each channel weighted by its share.
 
+Beside the image it prints, per light, collision densities next to the Dual Scattering quantities
+that stand for them: the scattered light meeting fibres at the face travelling out against A_b / t,
+the fibres it crosses per fibre of the light's depth (a two-stream's diffusivity), and the
+forward-only light by depth against T_f's Poisson average.
+
     python benchmarks/probe_slab_montecarlo.py --set userstudy           # ~1 min (the table) + 5 s a light
     python benchmarks/probe_slab_montecarlo.py --set brown --on-cone      # intermediate bounces kept on the cone
     python benchmarks/probe_slab_montecarlo.py --set brown --window-test  # forward-only light as Dual Scattering sees it
@@ -80,6 +85,7 @@ def cell_of(theta_i, theta_r, phi):
 
 
 def wrapped(phi):
+    """phi in [-pi, pi)."""
     return np.mod(phi + math.pi, 2 * math.pi) - math.pi
 
 
@@ -162,7 +168,7 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
             near = hairs < NEAR_FACE
             out.near_face += [weight[near & (d[:, 2] > 0)].sum(0), weight[near & (d[:, 2] < 0)].sum(0)]
             np.add.at(out.forward_density, (hairs[~turned] / DENSITY_STEP).astype(np.int64), weight[~turned] / DENSITY_STEP)
-            depth_bin = np.searchsorted(DEPTH_EDGES, -z * light_rate, side="right") - 1
+            depth_bin = np.searchsorted(DEPTH_EDGES, hairs, side="right") - 1
             np.add.at(out.by_depth, (depth_bin, turned.astype(np.int64)), seen)
             if window_test:
                 forward = ~turned
