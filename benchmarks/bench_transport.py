@@ -65,6 +65,7 @@ COUNT_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, np.inf)
 # the wig), so that no fibre's end or the slab's sides are in sight: in a slab that ended in the
 # view, the lights from behind and beside reached the seen fibres only along its edges
 SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-3.5, 3.5), (-4.5, 3.5), 0.4, 9
+SPARSE_STRANDS, SPARSE_DIAMETER, SPARSE_SIZE = 300, 0.02, 128  # rung 1's wig: thick fibres that hardly touch
 
 
 def research_preset(bsdf: dict) -> Preset:
@@ -180,6 +181,12 @@ def scene_with_groom(groom_settings: dict, size: int):
     for light in data["light"]:
         light.pop("reference", None)
     return scene_from_dict(data, path)
+
+
+def sparse_scene(strands: int = SPARSE_STRANDS, diameter: float = SPARSE_DIAMETER, size: int = SPARSE_SIZE):
+    """Rung 1's scene: the default camera and lights at ``size`` x ``size`` pixels over a procedural
+    wig of ``strands`` fibres of ``diameter``."""
+    return scene_with_groom({"path": "procedural:wig", "strands": strands, "diameter": diameter}, size)
 
 
 def slab_groom(density: float, thickness: float = SLAB_THICKNESS, diameter: float = 0.004, seed: int = 0):
@@ -316,9 +323,9 @@ def main(argv=None) -> int:
     parser.add_argument("--sets", default="userstudy,brown")
     parser.add_argument("--rungs", default="0,1,2,3,4")
     parser.add_argument("--fibre-samples", type=int, default=4000, help="rung 0: direction pairs")
-    parser.add_argument("--sparse-strands", type=int, default=300, help="rung 1: fibres of the sparse wig")
-    parser.add_argument("--sparse-diameter", type=float, default=0.02, help="rung 1: their diameter")
-    parser.add_argument("--sparse-size", type=int, default=128, help="rung 1: image size")
+    parser.add_argument("--sparse-strands", type=int, default=SPARSE_STRANDS, help="rung 1: fibres of the sparse wig")
+    parser.add_argument("--sparse-diameter", type=float, default=SPARSE_DIAMETER, help="rung 1: their diameter")
+    parser.add_argument("--sparse-size", type=int, default=SPARSE_SIZE, help="rung 1: image size")
     parser.add_argument("--sparse-spp", type=int, default=1024, help="rung 1: Mitsuba samples per pixel (two halves)")
     parser.add_argument("--slab-density", type=float, default=60.0, help="rung 4: fibres crossed per unit length")
     parser.add_argument("--slab-size", type=int, default=96, help="rung 4: image size")
@@ -339,8 +346,7 @@ def main(argv=None) -> int:
                   f"(Mitsuba {row['mitsuba_s']:.1f} s, afhfit {row['afhfit_s']:.1f} s)")
     if 1 in rungs:
         # a sparse wig: fibres that hardly touch
-        scene = scene_with_groom({"path": "procedural:wig", "strands": args.sparse_strands, "diameter": args.sparse_diameter},
-                                 args.sparse_size)
+        scene = sparse_scene(args.sparse_strands, args.sparse_diameter, args.sparse_size)
         groom = load_groom(scene.groom)
         for name in args.sets.split(","):
             bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]

@@ -275,9 +275,9 @@ def multiple_scattering(volume: Volume, phase: ConePhase, to_light_travel, gathe
 
 
 def references(args, scene, groom, bsdf):
-    """{light: (Mitsuba's full (H, W, 3), its direct part, its coverage (H, W))}: the set's own
-    files, or rendered for the slab."""
-    if not args.slab:
+    """{light: (Mitsuba's full (H, W, 3), its coverage (H, W), its direct part)}: the set's own
+    files, or rendered for the slab and the sparse wig."""
+    if not (args.slab or args.sparse):
         folder = bt.ROOT / "reference_images" / args.set
         cam = scene.camera
         read = lambda path, light: read_reference(path, light, cam.width, cam.height)
@@ -293,17 +293,22 @@ def references(args, scene, groom, bsdf):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--set", default="userstudy", help="the bundled set (its material; its groom unless --slab)")
-    parser.add_argument("--slab", action="store_true", help="bench_transport's rung 4 slab instead of the set's groom")
+    groom_choice = parser.add_mutually_exclusive_group()
+    groom_choice.add_argument("--slab", action="store_true", help="bench_transport's rung 4 slab instead of the set's groom")
+    groom_choice.add_argument("--sparse", action="store_true", help="bench_transport's rung 1 sparse wig (its defaults) instead")
     parser.add_argument("--grid", type=int, default=72, help="cells along the groom's longest side")
     parser.add_argument("--directions", type=int, default=96)
     parser.add_argument("--lights", default=None, help="comma-separated (default: all)")
-    parser.add_argument("--spp", type=int, default=256, help="--slab: Mitsuba's samples per pixel")
+    parser.add_argument("--spp", type=int, default=256, help="--slab, --sparse: Mitsuba's samples per pixel")
     parser.add_argument("--isotropic", action="store_true", help="scatter evenly over the sphere instead of along the fibres' cones")
     parser.add_argument("--hybrid-from", type=float, default=10.0, help="count from which the probe's multiple scattering stands in for afhfit's")
     args = parser.parse_args(argv)
     bsdf = json.loads((bt.ROOT / "reference_images" / args.set / "settings.json").read_text())["bsdf"]
     if args.slab:
         scene, groom = bt.slab_scene(96, 60.0)
+    elif args.sparse:
+        scene = bt.sparse_scene()
+        groom = load_groom(scene.groom)
     else:
         scene = afhfit.load_scene(bt.ROOT / bt.SETS[args.set])
         groom = load_groom(scene.groom)
@@ -341,8 +346,10 @@ def main(argv=None) -> int:
         mask = (alpha >= bt.COVERED) & (ours["A"] >= bt.COVERED)
         mitsuba = full - direct
         ratio = lambda image, where=mask: float(image[where].sum() / max(mitsuba[where].sum(), 1e-30))
+        whole = lambda multiple: float((ours["direct"] + multiple)[mask].sum() / max(full[mask].sum(), 1e-30))
         print(f"{light.name:10s} {iterations} iterations {time.perf_counter() - start:.0f} s: multiple / Mitsuba's: afhfit "
-              f"{ratio(ours['multiple']):.3f}, probe {ratio(probe):.3f}; appearance error afhfit "
+              f"{ratio(ours['multiple']):.3f}, probe {ratio(probe):.3f}; whole image afhfit {whole(ours['multiple']):.3f}, "
+              f"with the probe's {whole(probe):.3f}; appearance error afhfit "
               f"{appearance_error(ours['direct'] + ours['multiple'], full, mask)['appearance_rmse']:.4f}, probe "
               f"{appearance_error(ours['direct'] + probe, full, mask)['appearance_rmse']:.4f}")
         blocks, counts = coarse_mask(mask, 4), bt.block_counts(prepared, k)
