@@ -46,7 +46,7 @@ from afhfit.fit.problem import make_problem, split_residual_data  # noqa: E402
 from afhfit.fit.settings import fit_settings  # noqa: E402
 from afhfit.io.atomic import write_text_atomic  # noqa: E402
 from afhfit.io.images import read_reference  # noqa: E402
-from bench_transport import SETS, research_preset  # noqa: E402
+from bench_transport import SETS, research_preset, set_bsdf  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 # the research fit's recovery targets (issue 10): (absolute or relative, tolerance)
@@ -69,7 +69,7 @@ def bias_on_set(name: str) -> dict:
     started = time.perf_counter()
     scene = afhfit.load_scene(ROOT / SETS[name])
     folder = ROOT / "reference_images" / name
-    preset = research_preset(json.loads((folder / "settings.json").read_text())["bsdf"])
+    preset = research_preset(set_bsdf(name))
     settings = fit_settings(scene)
     data = load_fit_data(scene, settings)
     problem = make_problem(data, "research", preset.params, settings)

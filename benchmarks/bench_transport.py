@@ -68,6 +68,11 @@ SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-3.5, 3.5), (-4.5, 3.5), 0.4, 9
 SPARSE_STRANDS, SPARSE_DIAMETER, SPARSE_SIZE = 300, 0.02, 128  # rung 1's wig: thick fibres that hardly touch
 
 
+def set_bsdf(name: str) -> dict:
+    """The Mitsuba ``hair`` BSDF parameters that made the bundled reference set ``name``."""
+    return json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
+
+
 def research_preset(bsdf: dict) -> Preset:
     """The research preset of a Mitsuba ``hair`` BSDF's parameters (CONTRACT.md: same meaning)."""
     return Preset("research", params_from_values(research_controls(bsdf), "Mitsuba hair BSDF"))
@@ -146,8 +151,7 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
     against the full reference, with afhfit's multiple scattering against Mitsuba's full - direct."""
     scene = afhfit.load_scene(scene_path)
     folder = ROOT / "reference_images" / name
-    settings = json.loads((folder / "settings.json").read_text())
-    preset = research_preset(settings["bsdf"])
+    preset = research_preset(set_bsdf(name))
     start = time.perf_counter()
     prepared = prepare_scene(scene)  # once: the passes are shaded with its counts, which split rung 3
     passes = research_passes(preset, prepared)
@@ -221,8 +225,9 @@ def slab_scene(size: int, density: float):
     return dataclasses.replace(scene, lights=tuple(light for light in scene.lights if facing_slab(light))), slab_groom(density)
 
 
-def ladder_on_groom(bsdf: dict, scene, groom, spp: int) -> tuple[dict, dict]:
-    """Rungs 1 and 4: Mitsuba renders ``groom`` (max_depth 2 and full depth) beside afhfit's passes.
+def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict, dict]:
+    """Rungs 1 and 4: Mitsuba renders ``groom`` (max_depth 2 and full depth) beside afhfit's passes
+    over ``prepared`` (prepare_scene(scene, groom): it holds no material, so one serves every set).
 
     Each reference is the mean of two renders of spp / 2 samples with seeds 0 and 1, and half
     their difference is its noise: ``mitsuba_noise`` holds, per split, the relative difference of
@@ -234,7 +239,7 @@ def ladder_on_groom(bsdf: dict, scene, groom, spp: int) -> tuple[dict, dict]:
 
     preset = research_preset(bsdf)
     start = time.perf_counter()
-    passes = research_passes(preset, prepare_scene(scene, groom))
+    passes = research_passes(preset, prepared)
     seconds = time.perf_counter() - start
     rows, images, mitsuba_s = {}, {}, 0.0
     for light in scene.lights:
@@ -338,7 +343,7 @@ def main(argv=None) -> int:
     images = {}
     if 0 in rungs:
         for name in args.sets.split(","):
-            bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
+            bsdf = set_bsdf(name)
             row = results[f"fibre-{name}"] = fibre_function_rung(bsdf, args.fibre_samples)
             print(f"\nrung 0, {name}: S cos(theta_i) / Mitsuba's h-averaged eval on {row['compared']} of "
                   f"{row['samples']} directions: min {row['ratio_min']:.4f} median {row['ratio_median']:.4f} "
@@ -348,20 +353,20 @@ def main(argv=None) -> int:
         # a sparse wig: fibres that hardly touch
         scene = sparse_scene(args.sparse_strands, args.sparse_diameter, args.sparse_size)
         groom = load_groom(scene.groom)
+        prepared = prepare_scene(scene, groom)
         for name in args.sets.split(","):
-            bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
             key = f"sparse-{name}"
-            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(bsdf, scene, groom, args.sparse_spp)
+            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(set_bsdf(name), scene, groom, prepared, args.sparse_spp)
             results[key]["groom"] = {"strands": args.sparse_strands, "diameter": args.sparse_diameter,
                                      "size": args.sparse_size, "spp": args.sparse_spp}
             print_set(key, results[key])
         figure(images["rung1"], "direct", RESULTS / "transport_rung1.png")
     if 4 in rungs:
         scene, groom = slab_scene(args.slab_size, args.slab_density)
+        prepared = prepare_scene(scene, groom)
         for name in args.sets.split(","):
-            bsdf = json.loads((ROOT / "reference_images" / name / "settings.json").read_text())["bsdf"]
             key = f"slab-{name}"
-            results[key], images.setdefault("rung4", {})[key] = ladder_on_groom(bsdf, scene, groom, args.slab_spp)
+            results[key], images.setdefault("rung4", {})[key] = ladder_on_groom(set_bsdf(name), scene, groom, prepared, args.slab_spp)
             results[key]["groom"] = {"fibres": groom.n_strands, "density": args.slab_density, "thickness": SLAB_THICKNESS,
                                      "size": args.slab_size, "spp": args.slab_spp}
             print_set(key, results[key])

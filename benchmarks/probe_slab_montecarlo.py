@@ -42,11 +42,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_transport import ROOT, SLAB_THICKNESS, research_preset, slab_scene  # noqa: E402
+from bench_transport import SLAB_THICKNESS, research_preset, set_bsdf, slab_scene  # noqa: E402
 
 DEPTH_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, math.inf)  # hairs toward the light (bench_transport's bins)
 CELLS_THETA, CELLS_PHI = 180, 360  # theta_r, phi cells of 1 degree
 INCLINATIONS = 181  # theta_i from -90 to 90 degrees, 1 degree apart (nearest)
+INCLINATION_ANGLES = np.radians(np.linspace(-90, 90, INCLINATIONS)).clip(-1.5699, 1.5699)  # S is finite off grazing
 CELL = (math.pi / CELLS_THETA) * (2 * math.pi / CELLS_PHI)
 SURVIVAL = 0.05  # Russian roulette below this weight
 NEAR_FACE = 0.5  # hairs toward the light within which a collision counts as at the face
@@ -63,7 +64,7 @@ def fibre_table(preset) -> np.ndarray:
     theta_r = (np.arange(CELLS_THETA) + 0.5) * math.pi / CELLS_THETA - math.pi / 2
     phi = (np.arange(CELLS_PHI) + 0.5) * 2 * math.pi / CELLS_PHI - math.pi
     rows = []
-    for theta_i in np.radians(np.linspace(-90, 90, INCLINATIONS)).clip(-1.5699, 1.5699):
+    for theta_i in INCLINATION_ANGLES:
         s = np.asarray(afhfit.scattering(preset, np.float32(theta_i), theta_r[:, None], phi[None, :]), np.float64)
         rows.append(s * (np.cos(theta_r)[:, None, None] ** 2 * CELL))
     return np.stack(rows).astype(np.float32)
@@ -128,8 +129,7 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
     # domega_r, not int S cos(theta_r) domega_r = A <cos theta_r> / cos theta_i (> A toward grazing,
     # where the lobe leans toward the normal plane: kept at theta, the weights would grow without bound).
     theta_cells = (np.arange(CELLS_THETA) + 0.5) * math.pi / CELLS_THETA - math.pi / 2
-    cos_inclination = np.cos(np.radians(np.linspace(-90, 90, INCLINATIONS)).clip(-1.5699, 1.5699))
-    cone_albedo = (total.reshape(INCLINATIONS, CELLS_THETA, CELLS_PHI) / np.cos(theta_cells)[:, None]).sum((1, 2)) * cos_inclination
+    cone_albedo = (total.reshape(INCLINATIONS, CELLS_THETA, CELLS_PHI) / np.cos(theta_cells)[:, None]).sum((1, 2)) * np.cos(INCLINATION_ANGLES)
     stacked = (cdf + np.arange(INCLINATIONS)[:, None]).ravel()  # each row's CDF offset by its index: one sorted array
     light_rate = sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])  # hairs per unit depth
     phi_light = math.atan2(-light_direction[0], -light_direction[2])
@@ -213,7 +213,7 @@ def main(argv=None) -> int:
     parser.add_argument("--window-test", action="store_true", help="the forward-only light seen as from the light / the N^G window")
     parser.add_argument("--out", type=Path, help="a JSON file for the numbers")
     args = parser.parse_args(argv)
-    bsdf = json.loads((ROOT / "reference_images" / args.set / "settings.json").read_text())["bsdf"]
+    bsdf = set_bsdf(args.set)
     start = time.perf_counter()
     if args.table and args.table.exists():
         table = np.load(args.table)
@@ -226,6 +226,7 @@ def main(argv=None) -> int:
     y, x = np.mgrid[0:scene.camera.height, 0:scene.camera.width] + 0.5
     toward_camera = -ray_directions(scene.camera, x.ravel(), y.ravel())
     rng = np.random.default_rng(args.seed)
+    dual_scattering = dual_scattering_of(bsdf)
     rows = {}
     for light in scene.lights:
         start = time.perf_counter()
@@ -246,7 +247,7 @@ def main(argv=None) -> int:
                 row[f"{key}_over_actual"] = (out.windows[key].mean(-1) / np.maximum(actual, 1e-30)).tolist()
                 print(f"    forward-only seen from {key:8s} / as it came: "
                       + " ".join(f"{v:.2f}" for v in row[f"{key}_over_actual"][:3]))
-        row.update(against_dual_scattering(out, bsdf, np.asarray(light.direction, np.float64), args.density))
+        row.update(against_dual_scattering(out, dual_scattering, np.asarray(light.direction, np.float64), args.density))
         print(f"    at the face, out / in (per unscattered collision): {np.round(row['face_out'], 3)} / "
               f"{np.round(row['face_in'], 3)}; A_b / t {np.round(row['A_b_over_t'], 3)}; the outward light "
               f"crosses {np.round(row['outward_crossings_per_fibre'], 2)} fibres per fibre of depth\n"
@@ -257,7 +258,15 @@ def main(argv=None) -> int:
     return 0
 
 
-def against_dual_scattering(out: Tallies, bsdf: dict, light_direction, sigma) -> dict:
+def dual_scattering_of(bsdf: dict):
+    """Dual Scattering's tables (dual_scattering.DualScatteringTable) of the research preset of ``bsdf``."""
+    import afhfit.shading.dual_scattering as ds
+    from afhfit.shading.research import lobe_energies
+
+    return ds.dual_scattering_table(lobe_energies(research_preset(bsdf).params))
+
+
+def against_dual_scattering(out: Tallies, table, light_direction, sigma) -> dict:
     """The walk's collision densities beside the Dual Scattering quantities that stand for them, per
     channel, at the light's inclination: the light coming back out at the face against A_b / t
     (what A_b returns before the point's own fibre passes it on, with m = the slab's depth in the
@@ -266,9 +275,8 @@ def against_dual_scattering(out: Tallies, bsdf: dict, light_direction, sigma) ->
     import jax.numpy as jnp
 
     import afhfit.shading.dual_scattering as ds
-    from afhfit.shading.research import lobe_energies
 
-    at = ds.lookup(ds.dual_scattering_table(lobe_energies(research_preset(bsdf).params)), jnp.asarray(angles(-light_direction)[0]))
+    at = ds.lookup(table, jnp.asarray(angles(-light_direction)[0]))
     light_rate = sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])
     a_b_over_t = np.asarray(ds.attenuation_behind(at, jnp.asarray(SLAB_THICKNESS * light_rate))) / np.asarray(at.volume.passed)
     unscattered = 1.0 - math.exp(-NEAR_FACE)  # collisions within NEAR_FACE per photon before any scattering

@@ -24,7 +24,7 @@ light scattered at least once on a voxel grid and gathers it at afhfit's visible
   source iteration to a relative change of 2e-3;
 - at a fragment, L = sum_k S(-d_k -> camera) cos(theta_k) I_k (4 pi / K), the renderer's convention.
 
-    python benchmarks/probe_volume_transport.py [--set userstudy | --slab] [--grid 72] [--directions 96]
+    python benchmarks/probe_volume_transport.py [--set userstudy] [--slab | --sparse] [--grid 72] [--directions 96]
         [--lights low_right,front] [--isotropic]
 
 Measured (2026-12-24, 2-core CPU, 30-45 s a light at 72 cells): on the bundled wigs the probe's
@@ -45,7 +45,6 @@ the probe's on the 4x4 blocks of at least --hybrid-from hairs toward the light, 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -303,7 +302,7 @@ def main(argv=None) -> int:
     parser.add_argument("--isotropic", action="store_true", help="scatter evenly over the sphere instead of along the fibres' cones")
     parser.add_argument("--hybrid-from", type=float, default=10.0, help="count from which the probe's multiple scattering stands in for afhfit's")
     args = parser.parse_args(argv)
-    bsdf = json.loads((bt.ROOT / "reference_images" / args.set / "settings.json").read_text())["bsdf"]
+    bsdf = bt.set_bsdf(args.set)
     if args.slab:
         scene, groom = bt.slab_scene(96, 60.0)
     elif args.sparse:

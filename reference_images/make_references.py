@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from afhfit.errors import InputError  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
+from afhfit.io.atomic import write_text_atomic  # noqa: E402
 from afhfit.reference import BLOND_HAIR, BROWN_HAIR, relative_rmse, render_reference, select_variant  # noqa: E402
 from afhfit.reference.mitsuba import CURVE_SHAPE, MAX_SPANS_PER_SHAPE, POLYLINE_PIECES, curve_files, groom_digest  # noqa: E402
 from afhfit.scene import load_scene  # noqa: E402
@@ -262,11 +263,7 @@ def merge_command(args) -> dict:
     sqrt(c / (spp_1 + spp_2)), recorded per light in settings.json."""
     from afhfit.fit.report import appearance_error
 
-    first, second = (json.loads((folder / "settings.json").read_text()) if (folder / "settings.json").exists() else None
-                     for folder in (args.first, args.second))
-    for folder, settings in ((args.first, first), (args.second, second)):
-        if settings is None:
-            raise InputError(f"{folder / 'settings.json'}: missing (not a folder of renders)")
+    first, second = (read_settings(folder) for folder in (args.first, args.second))
     groom_1, groom_2 = ({k: v for k, v in settings["groom"].items() if k != "digest"} for settings in (first, second))
     if groom_1 != groom_2:
         raise InputError(f"{args.second / 'settings.json'}: groom {groom_2} differs from {args.first / 'settings.json'}'s {groom_1}")
@@ -318,6 +315,14 @@ def merge_command(args) -> dict:
     return merged
 
 
+def read_settings(folder: Path) -> dict:
+    """A folder of renders' settings.json."""
+    path = folder / "settings.json"
+    if not path.exists():
+        raise InputError(f"{path}: missing (not a folder of renders)")
+    return json.loads(path.read_text())
+
+
 def seeds(settings: dict) -> set:
     """The seeds a folder's renders were made with (one, or a list once merged)."""
     seed = settings.get("seed")
@@ -335,10 +340,8 @@ def merge_settings(path: Path, settings: dict) -> None:
 
 
 def write_settings(path: Path, settings: dict) -> None:
-    """settings.json written whole or not at all (a temporary name, then a rename)."""
-    partial = path.with_suffix(".partial")
-    partial.write_text(json.dumps(settings, indent=2) + "\n")
-    os.replace(partial, path)
+    """settings.json written whole or not at all."""
+    write_text_atomic(path, json.dumps(settings, indent=2) + "\n")
 
 
 def photographed(rgba: np.ndarray, gain: np.ndarray, background: np.ndarray, noise: float,
