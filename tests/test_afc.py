@@ -361,9 +361,9 @@ angles = st.floats(-89.9, 89.9).map(lambda d: d * DEG)
 
 @settings(max_examples=40, deadline=None)
 @given(controls, angles, angles, st.floats(-math.pi, math.pi), st.floats(0, 1e4), st.floats(0, 1))
-def test_values_and_gradients_finite_at_extremes(values, theta_i, theta_r, phi, n, crossing_sin2):
+def test_values_and_gradients_finite_at_extremes(values, theta_i, theta_r, phi, n, inclination_per_turn2):
     p = params(**values)
-    value, grads = radiance_and_gradient(p, geometry(theta_i, theta_r, phi, n, 0.5, crossing_sin2=crossing_sin2))
+    value, grads = radiance_and_gradient(p, geometry(theta_i, theta_r, phi, n, 0.5, inclination_per_turn2=inclination_per_turn2))
     assert np.isfinite(value) and value >= 0
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(grads))
 

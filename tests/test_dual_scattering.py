@@ -155,19 +155,31 @@ def test_research_forward_azimuthal_variance_is_the_fibre_functions(azimuthal_ro
         np.testing.assert_allclose(np.asarray(table.azimuthal_f2)[k], expected, rtol=0.05)
 
 
-def test_turned_variance_is_the_crossings_share_of_the_azimuthal_spread_added_once():
-    """None where the fibres in the way are parallel (Zinke et al.'s premise), sin^2 psi times the
-    table's azimuthal variance as they turn across, added once to the n beta_f^2 of the counts."""
+def test_turned_variance_is_that_of_theta_h_under_random_turns_about_the_fibre_in_the_way():
+    """Light crossing the point's fibre t and a fibre b at psi to it squarely (along t x b) turned
+    about b by random angles of the table's azimuthal variance (scaled small, where the variance
+    is linear in the turn's): the variance of theta_h = (theta_i + theta_r) / 2 that the turns give
+    is turned_variance(sin^2 psi), and nothing where the fibres are parallel; it is added once to
+    the n beta_f^2 of the counts and leaves the light's amount as it is."""
     table = ds.dual_scattering_table(research.lobe_energies(research.params_from_values({}, "test")))
-    at = ds.lookup(table, jnp.asarray([0.3, -0.8]))
-    np.testing.assert_array_equal(ds.turned_variance(at, 0.0), 0.0 * at.azimuthal_f2)
+    at = ds.lookup(table, jnp.asarray([0.0, 0.0]))
+    sigma2 = float(np.asarray(at.azimuthal_f2)[1, 0])
+    assert 0.1 < sigma2 < (math.pi / 2) ** 2
+    scale = 1e-3  # turns of standard deviation scale * sigma_phi
+    turns = np.random.default_rng(0).normal(0.0, scale * math.sqrt(sigma2), 200_000)
+    t = np.array([1.0, 0.0, 0.0])
+    for psi in (0.0, 0.4, 1.1, math.pi / 2):
+        b = np.array([math.cos(psi), math.sin(psi), 0.0])
+        w = np.array([0.0, 0.0, 1.0])  # across both fibres
+        rotated = w[None] * np.cos(turns)[:, None] + np.cross(b, w)[None] * np.sin(turns)[:, None]  # Rodrigues, w . b = 0
+        theta_i = np.arcsin(rotated @ t)
+        expected = float(np.asarray(ds.turned_variance(at, jnp.asarray([math.sin(psi) ** 2] * 2)))[1, 0]) * scale**2
+        np.testing.assert_allclose(np.var(theta_i / 2.0), expected, rtol=0.02, atol=1e-14)
     sin2 = jnp.asarray([0.25, 1.0])
-    np.testing.assert_allclose(ds.turned_variance(at, sin2), sin2 * at.azimuthal_f2, rtol=1e-6)
-    assert np.all(np.asarray(at.azimuthal_f2) > 0.1) and np.all(np.asarray(at.azimuthal_f2) < (math.pi / 2) ** 2)
     count = jnp.asarray([3.0, 40.0])
     plain = ds.path_to_light(count, 0.0, at.a_f, at.beta_f2)
     turned = ds.path_to_light(count, 0.0, at.a_f, at.beta_f2, ds.turned_variance(at, sin2))
-    np.testing.assert_allclose(turned.variance - plain.variance, sin2 * at.azimuthal_f2, rtol=1e-5)
+    np.testing.assert_allclose(turned.variance - plain.variance, ds.turned_variance(at, sin2), rtol=1e-5)
     np.testing.assert_array_equal(turned.scattered, plain.scattered)
 
 

@@ -114,7 +114,7 @@ def test_the_chunked_image_jacobian_is_the_whole_renders():
     prepared = synthetic_prepared(size=16, lights=2)
     crossing = np.random.default_rng(3).uniform(size=prepared.geometry.hair_count.shape)
     prepared = dataclasses.replace(prepared, geometry=dataclasses.replace(
-        prepared.geometry, crossing_sin2=jnp.asarray(crossing, jnp.float32)))
+        prepared.geometry, inclination_per_turn2=jnp.asarray(crossing, jnp.float32)))
     for kind, free in (("research", {"ior", "absorption", "longitudinal_roughness", "azimuthal_roughness"}),
                        ("afc", {"tt_azimuthal_width", "forward_intensity", "back_width", "r_shift"})):
         start = default_preset(kind).params

@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from afhfit.groom.strands import Groom
-from afhfit.render.shadow_rays import (FibreScene, blockers_across_width, crossing_sin2, first_blockers, nearest_on_axis, ray_starts,
+from afhfit.render.shadow_rays import (FibreScene, blockers_across_width, first_blockers, inclination_per_turn2, nearest_on_axis, ray_starts,
                                       width_rays)
 from afhfit.render.shadows import segment_starts
 from afhfit.shading.base import WIDTH_PARTS
@@ -96,10 +98,10 @@ def test_a_fibre_shadowing_half_the_width_darkens_that_half(aside, lit):
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.5, 1.2, np.pi / 2])
-def test_crossing_sin2_is_that_of_the_fibre_in_the_way(angle):
+def test_inclination_per_turn2_is_that_of_the_fibre_in_the_way(angle):
     """Fibre 0 along x, lit from +z through fibre 1, 0.2 above it at ``angle`` to it across the
-    whole width: every part is blocked by fibre 1, and crossing_sin2 is sin^2(angle); without
-    fibre 1 nothing is blocked and it is 0."""
+    whole width: every part is blocked by fibre 1, and inclination_per_turn2 is sin^2(angle) (the
+    light crosses both fibres squarely); without fibre 1 nothing is blocked and it is 0."""
     t = np.linspace(-0.5, 0.5, 5)[:, None]
     below = t * [1.0, 0.0, 0.0]
     above = t * [np.cos(angle), np.sin(angle), 0.0] + [0.0, 0.0, 0.2]
@@ -112,8 +114,35 @@ def test_crossing_sin2_is_that_of_the_fibre_in_the_way(angle):
         assert np.all((blockers >= 0) == blocked)
         if blocked:
             assert np.all(np.searchsorted(groom.offsets, blockers, side="right") - 1 == 1)  # fibre 1's segments
-        value = crossing_sin2(groom, tangent, blockers, np.ones((1, WIDTH_PARTS), np.float32))
+        value = inclination_per_turn2(groom, tangent, np.array([0.0, 0.0, 1.0]), blockers, np.ones((1, WIDTH_PARTS), np.float32))
         np.testing.assert_allclose(value, [np.sin(angle) ** 2 if blocked else 0.0], atol=1e-6)
+
+
+def _turned(t, b, w, turn):
+    """The inclination (radians) of the light w rotated by ``turn`` about the unit axis b to the unit axis t."""
+    rotated = w * np.cos(turn) + np.cross(b, w) * np.sin(turn) + b * (b @ w) * (1.0 - np.cos(turn))
+    return np.arcsin(np.clip(rotated @ t, -1.0, 1.0))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_inclination_per_turn2_is_the_squared_slope_of_a_turn(seed):
+    """Against finite differences of a real rotation: the light w turned by +-1e-4 rad about the
+    blocker's axis b (Rodrigues), its inclination to t differenced; the formula's bound
+    1 - (w . b)^2 holds everywhere. One blocked part per case: a single segment as blocker."""
+    rng = np.random.default_rng(seed)
+    t, b, w = (v / np.linalg.norm(v) for v in rng.normal(size=(3, 3)))
+    h = 1e-4
+    slope = (_turned(t, b, w, h) - _turned(t, b, w, -h)) / (2 * h)
+    groom = strands(np.stack([np.stack([np.zeros(3), b])]), DIAMETER)
+    blockers = np.full((WIDTH_PARTS, 1), -1, np.int64)
+    blockers[0] = 0
+    share = np.zeros((1, WIDTH_PARTS), np.float32)
+    share[0, 0] = 1.0
+    value = inclination_per_turn2(groom, t[None].astype(np.float32), w, blockers, share)[0]
+    assert value <= 1.0 - (w @ b) ** 2 + 1e-5
+    if abs(w @ t) < 0.95:  # away from the pole, where theta is smooth in the turn
+        np.testing.assert_allclose(value, slope**2, rtol=1e-3, atol=1e-5)
 
 
 def test_only_the_parts_asked_for_are_cast():

@@ -27,9 +27,9 @@ from ..io.atomic import atomic_output
 from ..shading.base import WIDTH_PARTS
 from .fragments import Fragments
 
-FORMAT_VERSION = 6  # 1: no metadata; 2: no parts of the width; 3: blocked counts only; 4: no fragment segment; 5: no crossing angles; bump on a change of layout
+FORMAT_VERSION = 7  # 1: no metadata; 2: no parts of the width; 3: blocked counts only; 4: no fragment segment; 5: no crossing angles; 6: sin^2 of the crossing angle; bump on a change of layout or meaning
 FRAGMENT_FIELDS = ("pixel", "weight", "tangent", "position", "diameter", "strand_id", "segment", "alpha", "seen_across")
-LIGHT_ROWS = 3 + WIDTH_PARTS  # one light's rows: the grid's counts in front and behind, the light reaching each part, crossing_sin2
+LIGHT_ROWS = 3 + WIDTH_PARTS  # one light's rows: the grid's counts in front and behind, the light reaching each part, inclination_per_turn2
 RESERVED = ("__format__", "__kind__", "__key__", "__checksum__")
 
 
@@ -112,7 +112,7 @@ class Cache:
 
     def load_counts(self, key: str) -> np.ndarray | None:
         """One light's (LIGHT_ROWS, F) rows: the fibres in front of each fragment and behind it,
-        whether each part of its width is lit, and its crossing_sin2 (shading.base.ShadingGeometry)."""
+        whether each part of its width is lit, and its inclination_per_turn2 (shading.base.ShadingGeometry)."""
         data = self.load_arrays("counts", key, require=("counts",))
         if data is None:
             return None

@@ -35,7 +35,7 @@ def _inclination(along, perp):
 
 
 @jax.jit
-def _shading_geometry(tangent, to_camera, to_lights, strand_random, hair_count, hairs_behind, lit_across, crossing_sin2) -> ShadingGeometry:
+def _shading_geometry(tangent, to_camera, to_lights, strand_random, hair_count, hairs_behind, lit_across, inclination_per_turn2) -> ShadingGeometry:
     """The geometry of (F, 3) unit tangents and directions to the camera under (L, 3) unit
     directions toward the lights: theta_i, phi (F, L), theta_r (F, 1), and their trigonometry."""
     t = tangent[:, None, :]
@@ -52,25 +52,25 @@ def _shading_geometry(tangent, to_camera, to_lights, strand_random, hair_count, 
         strand_random=strand_random,
         hairs_behind=hairs_behind,
         lit_across=lit_across,
-        crossing_sin2=crossing_sin2,
+        inclination_per_turn2=inclination_per_turn2,
     )
 
 
 def shading_geometry(tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.ndarray, hair_count: np.ndarray,
                      hairs_behind: np.ndarray, strand_id: np.ndarray, lit_across: np.ndarray | None = None,
-                     crossing_sin2: np.ndarray | None = None) -> ShadingGeometry:
+                     inclination_per_turn2: np.ndarray | None = None) -> ShadingGeometry:
     """The :class:`ShadingGeometry` of F fragments under L lights, as float32 numpy arrays.
 
     ``tangent``, ``to_camera``: (F, 3) unit; ``to_lights``: (L, 3) unit, toward each light;
     ``hair_count``, ``hairs_behind``: (F, L), the fibres in front of each fragment and beyond it
     along each light; ``lit_across`` (F, L, WIDTH_PARTS): the share of the light reaching each
-    part of its width (default: shading.base.geometry's); ``crossing_sin2`` (F, L): ShadingGeometry's
+    part of its width (default: shading.base.geometry's); ``inclination_per_turn2`` (F, L): ShadingGeometry's
     (default 0). theta_i, phi and the counts are (F, L); theta_r and strand_random (F, 1).
     """
     count = len(tangent)
     rows = size_class(count)
-    crossing_sin2 = np.zeros(np.shape(hair_count), np.float32) if crossing_sin2 is None else crossing_sin2
-    per_light = [None if a is None else padded_rows(a, rows) for a in (hair_count, hairs_behind, lit_across, crossing_sin2)]
+    inclination_per_turn2 = np.zeros(np.shape(hair_count), np.float32) if inclination_per_turn2 is None else inclination_per_turn2
+    per_light = [None if a is None else padded_rows(a, rows) for a in (hair_count, hairs_behind, lit_across, inclination_per_turn2)]
     padded = _shading_geometry(
         padded_rows(tangent, rows), padded_rows(to_camera, rows), jnp.asarray(np.reshape(to_lights, (-1, 3)), jnp.float32),
         padded_rows(strand_random(strand_id)[:, None], rows), *per_light,

@@ -39,7 +39,7 @@ from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, visible_fragments
 from .geometry import shading_geometry
-from .shadow_rays import FibreScene, blockers_across_width, crossing_sin2, width_rays
+from .shadow_rays import FibreScene, blockers_across_width, inclination_per_turn2, width_rays
 from .shadows import look_up_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -124,8 +124,8 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
                 grid = shadow_grid(g, lights[j].direction, settings.shadow_resolution) if grids[j].cancelled() else grids[j].result()
                 in_front, behind = look_up_counts(grid, grid.layout.grid_coordinates(frags.position).T, frags.tangent, frags.diameter)
                 blockers = blockers_across_width(fibres, lights[j].direction, rays, weighed)
-                crossing = crossing_sin2(g, frags.tangent, blockers, share_seen)
-                return np.concatenate([np.stack([in_front, behind]), (blockers < 0) & weighed, crossing[None]])  # LIGHT_ROWS
+                turn = inclination_per_turn2(g, frags.tangent, -lights[j].direction, blockers, share_seen)
+                return np.concatenate([np.stack([in_front, behind]), (blockers < 0) & weighed, turn[None]])  # LIGHT_ROWS
 
             with progress(f"hairs between {len(frags.weight)} fragments and {len(missing)} light(s)", is_big(g)):
                 for j, count in zip(missing, pool.map(counts_toward, missing)):

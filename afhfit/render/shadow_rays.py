@@ -253,7 +253,7 @@ def blockers_across_width(fibres: FibreScene, direction: np.ndarray, rays: RaySt
     mostly from one side (under ``back_left`` on the 100k wig, 78% of Mitsuba's direct light
     from h > 0.25), and the shadow there is not the shadow in the middle (shading.base.WIDTH_PARTS
     has what one, two, four and eight parts measured). Which fibre blocks tells how the light it
-    scatters forward arrives (crossing_sin2).
+    scatters forward arrives (inclination_per_turn2).
     """
     ask = np.ones((WIDTH_PARTS, len(rays.origin) // WIDTH_PARTS), bool) if parts is None else np.asarray(parts, bool)
     blockers = np.full(ask.shape, -1, np.int64)
@@ -281,35 +281,52 @@ def first_blockers(fibres: FibreScene, direction: np.ndarray, starts: RayStarts)
     return blockers
 
 
-def crossing_sin2(groom: Groom, tangent: np.ndarray, blockers: np.ndarray, share_seen: np.ndarray) -> np.ndarray:
-    """ShadingGeometry.crossing_sin2 of F fragments of unit ``tangent`` (F, 3): sin^2 of the angle
-    between the fibre and the first fibre each blocked part's shadow ray meets (``blockers``,
-    (WIDTH_PARTS, F), -1 where none), averaged over the blocked parts weighed by the camera's
-    ``share_seen`` (F, WIDTH_PARTS); 0 where no part the camera sees is blocked."""
+def inclination_per_turn2(groom: Groom, tangent: np.ndarray, toward_light: np.ndarray, blockers: np.ndarray,
+                          share_seen: np.ndarray) -> np.ndarray:
+    """ShadingGeometry.inclination_per_turn2 of F fragments of unit ``tangent`` (F, 3) under the
+    light toward the unit ``toward_light`` (3,): (d theta / d phi)^2, the squared change in the
+    light's inclination theta to the fragment's fibre per radian of turn phi about the first fibre
+    each blocked part's shadow ray meets (``blockers``, (WIDTH_PARTS, F), -1 where none), averaged
+    over the blocked parts weighed by the camera's ``share_seen`` (F, WIDTH_PARTS); 0 where no part
+    the camera sees is blocked.
+
+    A turn d phi about the blocker's axis b moves the light's direction w by d phi (b x w), so
+    cos(theta) d theta = t . (b x w) d phi with t the fragment's axis:
+
+        (d theta / d phi)^2 = (w . (t x b))^2 / (1 - (w . t)^2),
+
+    sin^2 of the angle between the fibres where the light crosses both at right angles, 0 for
+    parallel fibres; it never exceeds |b x w|^2 = 1 - (w . b)^2 (the length of the turn, all of
+    it in theta), which bounds it where w runs along t."""
     out = np.zeros(len(tangent), np.float32)
-    _crossing_sin2(groom.points, np.ascontiguousarray(tangent, np.float32), np.ascontiguousarray(blockers),
-                   np.ascontiguousarray(share_seen, np.float32), out)
+    _inclination_per_turn2(groom.points, np.ascontiguousarray(tangent, np.float32), np.asarray(toward_light, np.float64),
+                           np.ascontiguousarray(blockers), np.ascontiguousarray(share_seen, np.float32), out)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _crossing_sin2(points, tangent, blockers, share_seen, out):
-    """:func:`crossing_sin2`, compiled: the blockers' segments are gathered at random from the whole
-    groom, which numpy did in 0.57 s a light on the 100k wig (8 parts of 324k fragments)."""
+def _inclination_per_turn2(points, tangent, w, blockers, share_seen, out):
+    """:func:`inclination_per_turn2`, compiled: the blockers' segments are gathered at random from
+    the whole groom, which numpy did in 0.57 s a light on the 100k wig (8 parts of 324k fragments)."""
+    w = w / math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     for f in range(tangent.shape[0]):
+        t0, t1, t2 = tangent[f, 0], tangent[f, 1], tangent[f, 2]
+        along = w[0] * t0 + w[1] * t1 + w[2] * t2
+        across2 = max(1.0 - along * along, 1e-12)  # cos^2 theta
         total, weighed = 0.0, 0.0
         for part in range(blockers.shape[0]):
-            b = blockers[part, f]
-            if b < 0:
+            s = blockers[part, f]
+            if s < 0:
                 continue
-            x = points[b + 1, 0] - points[b, 0]
-            y = points[b + 1, 1] - points[b, 1]
-            z = points[b + 1, 2] - points[b, 2]
-            cosine = x * tangent[f, 0] + y * tangent[f, 1] + z * tangent[f, 2]
-            length2 = max(x * x + y * y + z * z, 1e-30)
-            w = share_seen[f, part]
-            weighed += w * (1.0 - cosine * cosine / length2)
-            total += w
+            b0, b1, b2 = points[s + 1, 0] - points[s, 0], points[s + 1, 1] - points[s, 1], points[s + 1, 2] - points[s, 2]
+            norm = math.sqrt(max(b0 * b0 + b1 * b1 + b2 * b2, 1e-30))
+            b0, b1, b2 = b0 / norm, b1 / norm, b2 / norm
+            turn = w[0] * (t1 * b2 - t2 * b1) + w[1] * (t2 * b0 - t0 * b2) + w[2] * (t0 * b1 - t1 * b0)  # w . (t x b)
+            w_along_b = w[0] * b0 + w[1] * b1 + w[2] * b2
+            value = min(turn * turn / across2, max(1.0 - w_along_b * w_along_b, 0.0))
+            weight = share_seen[f, part]
+            weighed += weight * value
+            total += weight
         if total > 0.0:
             out[f] = min(max(weighed / total, 0.0), 1.0)
 

@@ -551,7 +551,7 @@ class AFCShader(ds.DualScatteringShader):
         geom = broadcast_geometry(geom)
         table, inverse_energy = self.multiple_scattering_table(params) if table is None else table
         at, inverse_energy = ds.lookup((table, inverse_energy), geom.theta_i)
-        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2, ds.turned_variance(at, geom.crossing_sin2))
+        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2, ds.turned_variance(at, geom.inclination_per_turn2))
         theta_h, _ = half_angles(geom.theta_i, geom.theta_r)
         inverse_cos2_theta_d = geom.inverse_cos2_theta_d
 

@@ -65,10 +65,11 @@ class ShadingGeometry(eqx.Module):
     # parts it sees make up for it): the shaders average over the parts, and its mean is directFraction
     lit_across: Float[Array, "... parts"]
     hairs_behind: Float[Array, "..."]  # fibres beyond the point along the light (DEEP_VOLUME: the model's)
-    # sin^2 of the angle between the fibre and the first fibres its shadow rays meet (mean over the
-    # blocked parts it shows; 0 where none is): how much of the forward-scattered light's azimuthal
-    # spread about those fibres turns into longitudinal spread about this one (dual_scattering.turned_variance)
-    crossing_sin2: Float[Array, "..."]
+    # (d theta_i / d phi)^2 for a turn phi of the light about the first fibres its shadow rays meet
+    # (mean over the blocked parts it shows; 0 where none is; render/shadow_rays.py): how much of the
+    # forward-scattered light's azimuthal spread about those fibres turns into longitudinal spread
+    # about this one (dual_scattering.turned_variance); sin^2 of their angle where the light crosses both squarely
+    inclination_per_turn2: Float[Array, "..."]
     strand_random: Float[Array, "..."]  # uniform in [0, 1), fixed per strand (glint angles)
     cos_theta_i: Float[Array, "..."]
     inverse_cos2_theta_d: Float[Array, "..."]  # 1 / cos^2(theta_d), floored (lobes.inverse_cos2)
@@ -81,22 +82,22 @@ class ShadingGeometry(eqx.Module):
 
 
 def geometry(theta_i, theta_r, phi, hair_count=0.0, strand_random=0.5, hairs_behind=None, lit_across=None,
-             crossing_sin2=None) -> ShadingGeometry:
+             inclination_per_turn2=None) -> ShadingGeometry:
     """A :class:`ShadingGeometry` from array-likes (defaults: lit directly, middle glint angle,
     a volume of fibres beneath as deep as Dual Scattering's semi-infinite one, the fibres in front
     parallel to this one, as the model takes them). ``lit_across`` (..., WIDTH_PARTS) defaults to
-    the model's real-time blend of the count, clip(1 - n), on the whole width; ``crossing_sin2``
+    the model's real-time blend of the count, clip(1 - n), on the whole width; ``inclination_per_turn2``
     to 0 in the count's shape."""
     hairs_behind = DEEP_VOLUME if hairs_behind is None else hairs_behind
-    crossing_sin2 = jnp.zeros_like(jnp.asarray(hair_count)) if crossing_sin2 is None else crossing_sin2
-    theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, crossing_sin2 = (
-        jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, crossing_sin2)
+    inclination_per_turn2 = jnp.zeros_like(jnp.asarray(hair_count)) if inclination_per_turn2 is None else inclination_per_turn2
+    theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, inclination_per_turn2 = (
+        jnp.asarray(x) for x in (theta_i, theta_r, phi, hair_count, strand_random, hairs_behind, inclination_per_turn2)
     )
     if lit_across is None:
         lit_across = jnp.repeat(jnp.clip(1.0 - hair_count, 0.0, 1.0)[..., None], WIDTH_PARTS, axis=-1)
     return ShadingGeometry(
         theta_i=theta_i, theta_r=theta_r, phi=phi, hair_count=hair_count, lit_across=jnp.asarray(lit_across),
-        hairs_behind=hairs_behind, strand_random=strand_random, crossing_sin2=crossing_sin2,
+        hairs_behind=hairs_behind, strand_random=strand_random, inclination_per_turn2=inclination_per_turn2,
         cos_theta_i=jnp.cos(theta_i),
         inverse_cos2_theta_d=inverse_cos2(0.5 * (theta_r - theta_i)),
         cos_half_phi=jnp.maximum(jnp.cos(0.5 * phi), 0.0),

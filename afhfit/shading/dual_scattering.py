@@ -20,8 +20,9 @@ Choices where published formulas disagree (see MODEL-NOTES.md):
 - the backscattering spread is the A1/A3-weighted mean of the two spreads,
   sigma_b = (1 + d_b a_f^2) (a_b s1 + a_b^3 s3) / (a_b + a_b^3); the published denominator
   a_b + a_b^3 (2 beta_f + 3 beta_b) adds radians to a pure number;
-- the fibres in the way are not taken parallel to the point's: sin^2 of their angle to its fibre
-  times the forward scattering's azimuthal spread is added to sigma_f^2 (turned_variance, why there);
+- the fibres in the way are not taken parallel to the point's: a turn about their axis changes
+  the light's inclination to the point's fibre, and that share of the forward scattering's
+  azimuthal spread is added to sigma_f^2 (turned_variance, why there);
 - the forward-scattered light arriving at a blocked point is sent back as direct light is,
   d_b T_blocked f_back, without the pseudo code's factor pi (combine_multiple, why there);
 - (1 - a_f^2) is computed as (1 - a_f)(1 + a_f) with 1 - a_f = a_b + absorbed supplied exactly by
@@ -157,25 +158,30 @@ def dual_scattering_table(energies: LobeEnergies) -> DualScatteringTable:
     return DualScatteringTable(a_f, a_b, beta_f2, azimuthal_f2, delta_b, sigma_b**2, volume)
 
 
-def turned_variance(at: DualScatteringTable, crossing_sin2):
+def turned_variance(at: DualScatteringTable, inclination_per_turn2):
     """The spread the fibres in the way add to the forward-scattered light as the point's fibre
-    sees it, sin^2(psi) sigma_phi^2: the table ``at`` looked up at the point's theta_i, psi the
-    angle between the point's fibre and the first fibres in the way (ShadingGeometry.crossing_sin2).
+    sees it, in theta_h: (d theta_i / d phi)^2 sigma_phi^2 / 4, the table ``at`` looked up at the
+    point's theta_i, d theta_i / d phi the change in the light's inclination to the point's fibre
+    per radian of turn about the first fibres in the way (ShadingGeometry.inclination_per_turn2).
 
     Zinke et al. take the fibres in front parallel to the point's: a fibre's forward scattering
     then spreads the light in azimuth about an axis the point shares, which leaves its inclination
     to the point's fibre, and the longitudinal spread beta_f^2 is all that reaches M. A fibre at an
-    angle psi spreads it about its own axis (by sigma_phi^2, mostly TT's azimuthal spread: about
-    0.4 rad^2 for the blond reference material), and of a turn about that axis the share sin^2 psi
-    is a turn about an axis across the point's fibre, which changes the light's inclination to it.
-    Only the first fibres' angle is known (the shadow rays stop there), so it is added once, not
-    once per fibre crossed. Measured against Mitsuba (research shader at the references'
-    material, benchmarks/bench_transport.py and bench_fit_bias.py): on the blond wig the multiple
-    scattering under the back light went from 0.90x to 0.95x Mitsuba's, under the side light from
-    1.14x to 1.10x, and the research fit's Gauss-Newton step from the true material from beta_m
-    +10%, tilt -0.66 deg to beta_m +4.8%, tilt -0.25 deg; once per fibre crossed it overshot the
-    sparse wig's (under the top light 0.46x -> 1.26x blond, brown 0.49x -> 2.47x)."""
-    return crossing_sin2 * at.azimuthal_f2
+    angle spreads it about its own axis (by sigma_phi^2, mostly TT's azimuthal spread: about
+    0.4 rad^2 for the blond reference material), and a turn about that axis changes the light's
+    inclination theta_i to the point's fibre by (d theta_i / d phi) d phi: a variance
+    (d theta_i / d phi)^2 sigma_phi^2 in theta_i, a quarter of it in theta_h = (theta_i + theta_r) / 2,
+    whose variance sigma_f^2 is. Only the first fibres' axes are known (the shadow rays stop
+    there), so it is added once, not once per fibre crossed.
+
+    Measured against Mitsuba (research shader at the references' material,
+    benchmarks/bench_transport.py): with sin^2 of the angle between the fibres for
+    (d theta_i / d phi)^2 and without the quarter (a variance in theta_i counted as one in
+    theta_h), the sparse wig's (rung 1) multiple scattering under the lights from above was
+    4-14x Mitsuba's in its blocks behind 1-3 fibres and 0.6x on the lit crown, appearance error
+    0.081-0.086 (blond top, top_back), 0.048-0.082 (brown); see bench_transport.py's rung 1 for
+    the numbers as here."""
+    return 0.25 * inclination_per_turn2 * at.azimuthal_f2
 
 
 def semi_infinite_reflectance(r, t, absorbed):

@@ -487,7 +487,7 @@ class ResearchShader(ds.DualScatteringShader):
         energies, table = self.multiple_scattering_table(params) if table is None else table
         at = ds.lookup(table, geom.theta_i)
         window = ds.lookup_window(energies.window, geom.theta_i, jnp.abs(geom.phi))  # (P, 3, ...)
-        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2, ds.turned_variance(at, geom.crossing_sin2))
+        path = ds.path_to_light(geom.hair_count, geom.lit, at.a_f, at.beta_f2, ds.turned_variance(at, geom.inclination_per_turn2))
         A_b = ds.attenuation_behind(at, geom.hairs_behind)  # the volume behind each point
         f_back = ds.backscattering(geom.theta_i, geom.theta_r, geom.cos_half_phi, A_b, at.delta_b, at.sigma_b2 + path.back_variance)
         f_scatter = forward_scattering(params, window, geom.theta_i, geom.theta_r, path.variance)
