@@ -66,6 +66,7 @@ COUNT_EDGES = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, np.inf)
 # view, the lights from behind and beside reached the seen fibres only along its edges
 SLAB_X, SLAB_Y, SLAB_THICKNESS, SLAB_POINTS = (-3.5, 3.5), (-4.5, 3.5), 0.4, 9
 SPARSE_STRANDS, SPARSE_DIAMETER, SPARSE_SIZE = 300, 0.02, 128  # rung 1's wig: thick fibres that hardly touch
+NOISE_PARTS = 8  # independent Mitsuba renders a reference of rungs 1 and 4 is the mean of (ladder_on_groom)
 
 
 def set_bsdf(name: str) -> dict:
@@ -229,12 +230,15 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict,
     """Rungs 1 and 4: Mitsuba renders ``groom`` (max_depth 2 and full depth) beside afhfit's passes
     over ``prepared`` (prepare_scene(scene, groom): it holds no material, so one serves every set).
 
-    Each reference is the mean of two renders of spp / 2 samples with seeds 0 and 1, and half
-    their difference is its noise: ``mitsuba_noise`` holds, per split, the relative difference of
-    the two halves' sums over the hair (divided by 2: the mean's own uncertainty in the ratio) and
-    half their appearance error. At 256 spp the direct references' sums differed by up to 2.5%
-    between seeds under the side lights (their light is in a few bright glints), as much as the
-    targets allow."""
+    Each reference is the mean of NOISE_PARTS renders of spp / NOISE_PARTS samples with seeds 0,
+    1, ...: ``mitsuba_noise`` holds, per split, the standard error of the ratio (the parts' sums
+    over the hair spread about their mean, over sqrt(NOISE_PARTS)) and the appearance error of the
+    mean from half that of the parts' two halves against each other. Two parts cannot measure a
+    spread whose tail is a few bright samples: under top_back the sparse wig's direct light is in
+    glints at the crown's silhouette, where renders of 256 spp ranged 1.007-1.104x afhfit's
+    (2026-12-24); two halves of 512 had read +-0.001 where 32 renders said +-0.011 at 1024 spp.
+    At 256 spp the direct references' sums differed by up to 2.5% between seeds under the side
+    lights (their light is in a few bright glints), as much as the targets allow."""
     from afhfit.reference import render_reference
 
     preset = research_preset(bsdf)
@@ -244,10 +248,10 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict,
     rows, images, mitsuba_s = {}, {}, 0.0
     for light in scene.lights:
         start = time.perf_counter()
-        halves = {depth: [render_reference(scene, groom, light, bsdf=bsdf, spp=max(1, spp // 2), max_depth=depth, seed=seed)
-                          for seed in (0, 1)] for depth in (2, 32)}
+        parts = {depth: [render_reference(scene, groom, light, bsdf=bsdf, spp=max(1, spp // NOISE_PARTS), max_depth=depth, seed=seed)
+                         for seed in range(NOISE_PARTS)] for depth in (2, 32)}
         mitsuba_s += time.perf_counter() - start
-        direct, full = (0.5 * (halves[depth][0] + halves[depth][1]) for depth in (2, 32))
+        direct, full = (np.mean(parts[depth], axis=0) for depth in (2, 32))
         ours = passes[light.name]
         mask = (full[..., 3] >= COVERED) & (ours["A"] >= COVERED)
         whole = ours["direct"] + ours["multiple"]
@@ -256,16 +260,19 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict,
             "whole": compare(whole, full[..., :3], mask),
             "multiple_ratio": compare(ours["multiple"], full[..., :3] - direct[..., :3], mask)["ratio"],
             "mitsuba_multiple_share": float(np.sum((full - direct)[mask, :3]) / max(np.sum(full[mask, :3]), 1e-30)),
-            "mitsuba_noise": {split: half_difference(*halves[depth], mask) for split, depth in (("direct", 2), ("whole", 32))},
+            "mitsuba_noise": {split: noise_of_mean(parts[depth], mask) for split, depth in (("direct", 2), ("whole", 32))},
         }
         images[light.name] = {"direct": (direct[..., :3], ours["direct"]), "whole": (full[..., :3], whole)}
     return {"lights": rows, "render_s": seconds, "mitsuba_s": mitsuba_s, "preset": preset_values(preset)}, images
 
 
-def half_difference(first: np.ndarray, second: np.ndarray, mask: np.ndarray) -> dict:
-    """The noise of the mean of two independent renders (RGBA), from their difference."""
-    between = compare(second[..., :3], first[..., :3], mask)
-    return {"ratio": abs(between["ratio"] - 1.0) / 2.0, "appearance_rmse": between["appearance_rmse"] / 2.0}
+def noise_of_mean(parts: list[np.ndarray], mask: np.ndarray) -> dict:
+    """The noise of the mean of independent renders (RGBA) of one image: the standard error of its
+    sum over the hair, relative, and half the appearance error between the means of its two halves."""
+    sums = np.array([np.sum(part[mask, :3], dtype=np.float64) for part in parts])
+    half = len(parts) // 2
+    between = compare(np.mean(parts[half:], axis=0)[..., :3], np.mean(parts[:half], axis=0)[..., :3], mask)
+    return {"ratio": float(sums.std(ddof=1) / np.sqrt(len(sums)) / sums.mean()), "appearance_rmse": between["appearance_rmse"] / 2.0}
 
 
 def preset_values(preset: Preset) -> dict:
@@ -331,10 +338,10 @@ def main(argv=None) -> int:
     parser.add_argument("--sparse-strands", type=int, default=SPARSE_STRANDS, help="rung 1: fibres of the sparse wig")
     parser.add_argument("--sparse-diameter", type=float, default=SPARSE_DIAMETER, help="rung 1: their diameter")
     parser.add_argument("--sparse-size", type=int, default=SPARSE_SIZE, help="rung 1: image size")
-    parser.add_argument("--sparse-spp", type=int, default=1024, help="rung 1: Mitsuba samples per pixel (two halves)")
+    parser.add_argument("--sparse-spp", type=int, default=1024, help="rung 1: Mitsuba samples per pixel (NOISE_PARTS renders)")
     parser.add_argument("--slab-density", type=float, default=60.0, help="rung 4: fibres crossed per unit length")
     parser.add_argument("--slab-size", type=int, default=96, help="rung 4: image size")
-    parser.add_argument("--slab-spp", type=int, default=256, help="rung 4: Mitsuba samples per pixel (two halves)")
+    parser.add_argument("--slab-spp", type=int, default=256, help="rung 4: Mitsuba samples per pixel (NOISE_PARTS renders)")
     args = parser.parse_args(argv)
     rungs = {int(r) for r in args.rungs.split(",")}
     RESULTS.mkdir(exist_ok=True)
