@@ -179,8 +179,8 @@ def turned_variance(at: DualScatteringTable, inclination_per_turn2):
     (d theta_i / d phi)^2 and without the quarter (a variance in theta_i counted as one in
     theta_h), the sparse wig's (rung 1) multiple scattering under the lights from above was
     4-14x Mitsuba's in its blocks behind 1-3 fibres and 0.6x on the lit crown, appearance error
-    0.081-0.086 (blond top, top_back), 0.048-0.082 (brown); see bench_transport.py's rung 1 for
-    the numbers as here."""
+    0.083 / 0.078 (blond top, top_back) and 0.082 / 0.047 (brown); as here 0.057 / 0.037 and
+    0.028 / 0.017, the dense wigs' within 0.002 of what they were."""
     return 0.25 * inclination_per_turn2 * at.azimuthal_f2
 
 
