@@ -85,6 +85,11 @@ def cell_of(theta_i, theta_r, phi):
     return i, t, p
 
 
+def hairs_per_depth(light_direction, sigma) -> float:
+    """The fibres the light's unscattered ray crosses per unit of the slab's depth (z)."""
+    return sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])
+
+
 def wrapped(phi):
     """phi in [-pi, pi)."""
     return np.mod(phi + math.pi, 2 * math.pi) - math.pi
@@ -131,7 +136,7 @@ def transport(table, light_direction, irradiance, camera_directions, sigma, dept
     theta_cells = (np.arange(CELLS_THETA) + 0.5) * math.pi / CELLS_THETA - math.pi / 2
     cone_albedo = (total.reshape(INCLINATIONS, CELLS_THETA, CELLS_PHI) / np.cos(theta_cells)[:, None]).sum((1, 2)) * np.cos(INCLINATION_ANGLES)
     stacked = (cdf + np.arange(INCLINATIONS)[:, None]).ravel()  # each row's CDF offset by its index: one sorted array
-    light_rate = sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])  # hairs per unit depth
+    light_rate = hairs_per_depth(light_direction, sigma)
     phi_light = math.atan2(-light_direction[0], -light_direction[2])
     d = np.tile(light_direction, (photons, 1))
     z = np.zeros(photons)
@@ -277,7 +282,7 @@ def against_dual_scattering(out: Tallies, table, light_direction, sigma) -> dict
     import afhfit.shading.dual_scattering as ds
 
     at = ds.lookup(table, jnp.asarray(angles(-light_direction)[0]))
-    light_rate = sigma * math.sqrt(1 - light_direction[1] ** 2) / abs(light_direction[2])
+    light_rate = hairs_per_depth(light_direction, sigma)
     a_b_over_t = np.asarray(ds.attenuation_behind(at, jnp.asarray(SLAB_THICKNESS * light_rate))) / np.asarray(at.volume.passed)
     unscattered = 1.0 - math.exp(-NEAR_FACE)  # collisions within NEAR_FACE per photon before any scattering
     at_n = [b for b in (1, 8, 16, 30, 50) if b < len(out.forward_density)]

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from afhfit.errors import InputError  # noqa: E402
 from afhfit.groom import load_groom  # noqa: E402
-from afhfit.io.atomic import write_text_atomic  # noqa: E402
+from afhfit.io.atomic import atomic_output, write_text_atomic  # noqa: E402
 from afhfit.reference import BLOND_HAIR, BROWN_HAIR, relative_rmse, render_reference, select_variant  # noqa: E402
 from afhfit.reference.mitsuba import CURVE_SHAPE, MAX_SPANS_PER_SHAPE, POLYLINE_PIECES, curve_files, groom_digest  # noqa: E402
 from afhfit.scene import load_scene  # noqa: E402
@@ -77,17 +77,15 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def write_image(path: Path, pixels: np.ndarray, spec: oiio.ImageSpec) -> None:
-    """Write with OpenImageIO to a temporary name beside ``path``, then rename: never half a file."""
-    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
-    out = oiio.ImageOutput.create(str(partial))
-    if out is None or not out.open(str(partial), spec):
-        raise OSError(f"{path}: cannot write ({oiio.geterror()})")
-    ok = out.write_image(pixels)
-    out.close()
-    if not ok:
-        partial.unlink(missing_ok=True)
-        raise OSError(f"{path}: cannot write ({oiio.geterror()})")
-    os.replace(partial, path)
+    """Write with OpenImageIO, whole or not at all (afhfit.io.atomic.atomic_output)."""
+    with atomic_output(path) as partial:
+        out = oiio.ImageOutput.create(str(partial))
+        if out is None or not out.open(str(partial), spec):
+            raise OSError(f"{path}: cannot write ({oiio.geterror()})")
+        ok = out.write_image(pixels)
+        out.close()
+        if not ok:
+            raise OSError(f"{path}: cannot write ({oiio.geterror()})")
 
 
 def write_exr(path: Path, rgba: np.ndarray) -> None:
@@ -235,7 +233,7 @@ def render_command(args: argparse.Namespace) -> dict:
         }
         print(f"noise ({light.name}): relative RMSE between two seeds {between:.4f}", flush=True)
 
-    merge_settings(args.out / "settings.json", settings)
+    merge_settings(args.out, settings)
     return settings
 
 
@@ -311,7 +309,7 @@ def merge_command(args) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     for name, image in images.items():  # only once every light has been read and checked
         write_exr(args.out / f"{name}.exr", image)
-    write_settings(args.out / "settings.json", merged)
+    write_settings(args.out, merged)
     return merged
 
 
@@ -329,19 +327,19 @@ def seeds(settings: dict) -> set:
     return set(seed) if isinstance(seed, list) else {seed}
 
 
-def merge_settings(path: Path, settings: dict) -> None:
-    """Write settings.json; lights rendered in an earlier run (``--lights``) keep their entries."""
-    if path.exists():
-        old = json.loads(path.read_text())
+def merge_settings(folder: Path, settings: dict) -> None:
+    """Write the folder's settings.json; lights rendered in an earlier run (``--lights``) keep their entries."""
+    if (folder / "settings.json").exists():
+        old = read_settings(folder)
         settings["lights"] = {**old.get("lights", {}), **settings["lights"]}
         if "noise" not in settings and "noise" in old:
             settings["noise"] = old["noise"]
-    write_settings(path, settings)
+    write_settings(folder, settings)
 
 
-def write_settings(path: Path, settings: dict) -> None:
-    """settings.json written whole or not at all."""
-    write_text_atomic(path, json.dumps(settings, indent=2) + "\n")
+def write_settings(folder: Path, settings: dict) -> None:
+    """The folder's settings.json, written whole or not at all."""
+    write_text_atomic(folder / "settings.json", json.dumps(settings, indent=2) + "\n")
 
 
 def photographed(rgba: np.ndarray, gain: np.ndarray, background: np.ndarray, noise: float,
