@@ -66,8 +66,10 @@ class RenderSettings:
     shadow_resolution: int = 256  # light-space grid cells per axis for hair counts
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     cache: bool = True  # keep the per-scene precomputation on disk
+    gather_directions: int = 0  # > 0: multiple scattering gathered from the fibres around each fragment (render/gather.py)
 
 
+MAX_GATHER_DIRECTIONS = 1024
 OUTSIDE_MATTE = "outside-matte"
 
 
@@ -203,6 +205,8 @@ def scene_from_dict(data: dict, path: Path | None = None) -> Scene:
     render = read_table(RenderSettings, data.get("render", {}), f"{where}: [render]")
     if render.antialias < 1 or render.antialias > 8:
         raise InputError(f"{where}: [render].antialias must be in 1..8, got {render.antialias}")
+    if not 0 <= render.gather_directions <= MAX_GATHER_DIRECTIONS:
+        raise InputError(f"{where}: [render].gather_directions must be in 0..{MAX_GATHER_DIRECTIONS}, got {render.gather_directions}")
     shader = data.get("shader", "afc")
     if shader not in ("afc", "research", "production"):
         raise InputError(f"{where}: shader must be 'afc', 'research' or 'production', got {shader!r}")

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import render as rendering
+from ..render.gather import slots_per_fragment
 
 CHUNK = 16384  # fragments per chunk: n x CHUNK x L x 3 floats of tangents at a time
 
@@ -46,7 +47,10 @@ class FragmentChunks(eqx.Module):
 
 
 def fragment_chunks(prepared, chunk: int = CHUNK) -> FragmentChunks:
-    """Cut ``prepared``'s fragments (sorted by pixel here) into chunks; computed once per scene."""
+    """Cut ``prepared``'s fragments (sorted by pixel here) into chunks; computed once per scene.
+    A fragment that gathers over K directions (render/gather.py) shades K + 1 points: the chunks
+    hold K times fewer of them."""
+    chunk = max(1, chunk // slots_per_fragment(prepared.geometry))
     pixel = np.asarray(prepared.pixel)
     order = np.argsort(pixel, kind="stable")
     count = pixel.size

@@ -34,20 +34,26 @@ def _inclination(along, perp):
     return jnp.arctan2(along, jnp.linalg.norm(perp, axis=-1))
 
 
+def angles(tangent, toward_light, toward_camera):
+    """(theta_i, theta_r, phi) of unit ``tangent``, ``toward_light`` and ``toward_camera``
+    vectors broadcast over their last axis (3), as the module docstring defines them."""
+    camera_along, camera_perp = _along_and_across(toward_camera, tangent)
+    light_along, light_perp = _along_and_across(toward_light, tangent)
+    sine = jnp.sum(tangent * jnp.cross(light_perp, camera_perp), axis=-1)
+    cosine = jnp.sum(light_perp * camera_perp, axis=-1)
+    phi = jnp.arctan2(sine, cosine)
+    return _inclination(light_along, light_perp), _inclination(camera_along, camera_perp), jnp.where(phi <= -jnp.pi, jnp.pi, phi)
+
+
 @jax.jit
 def _shading_geometry(tangent, to_camera, to_lights, strand_random, hair_count, hairs_behind, lit_across, inclination_per_turn2) -> ShadingGeometry:
     """The geometry of (F, 3) unit tangents and directions to the camera under (L, 3) unit
     directions toward the lights: theta_i, phi (F, L), theta_r (F, 1), and their trigonometry."""
-    t = tangent[:, None, :]
-    camera_along, camera_perp = _along_and_across(to_camera[:, None, :], t)
-    light_along, light_perp = _along_and_across(to_lights[None, :, :], t)
-    sine = jnp.sum(t * jnp.cross(light_perp, camera_perp), axis=-1)
-    cosine = jnp.sum(light_perp * camera_perp, axis=-1)
-    phi = jnp.arctan2(sine, cosine)
+    theta_i, theta_r, phi = angles(tangent[:, None, :], to_lights[None, :, :], to_camera[:, None, :])
     return geometry(
-        theta_i=_inclination(light_along, light_perp),
-        theta_r=_inclination(camera_along, camera_perp),
-        phi=jnp.where(phi <= -jnp.pi, jnp.pi, phi),
+        theta_i=theta_i,
+        theta_r=theta_r,
+        phi=phi,
         hair_count=hair_count,
         strand_random=strand_random,
         hairs_behind=hairs_behind,

@@ -33,13 +33,15 @@ from ..scene import Light, Scene
 from ..shading.base import WIDTH_PARTS, ShadingGeometry
 from . import camera as camera_module
 from . import fragments as fragments_module
+from . import gather as gather_module
 from . import shadow_rays as shadow_rays_module
 from . import shadows as shadows_module
 from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, visible_fragments
+from .gather import GATHER_ROWS, GatherHits, gather_hits, gathered_geometry, neighbour_rows
 from .geometry import shading_geometry
-from .shadow_rays import FibreScene, blockers_across_width, inclination_per_turn2, width_rays
+from .shadow_rays import FibreScene, blockers_across_width, inclination_per_turn2, seen_surface, width_rays
 from .shadows import look_up_counts, shadow_grid
 
 FRAGMENT_AXIS = "fragments"
@@ -144,7 +146,54 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     lit_across = np.moveaxis(lit, 0, -1) * share_seen[:, None, :]  # (F, L, parts)
     geometry = shading_geometry(frags.tangent, to_camera, to_lights, in_front, behind, frags.strand_id, lit_across, crossing)
     timings["angles_s"] = time.perf_counter() - start
+    if settings.gather_directions:
+        start = time.perf_counter()
+        hits, rows = gather_samples(scene, loaded, frags, to_camera, geometry.theta_r[:, 0], lights, cache, key, light_keys)
+        geometry = gathered_geometry(geometry, frags.tangent, to_camera, to_lights, hits, rows, settings.gather_directions)
+        timings["gather_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
+
+
+def gather_samples(scene: Scene, loaded: "GroomSource", frags: Fragments, to_camera: np.ndarray, theta_r: np.ndarray, lights,
+                   cache: Cache | None, key: str, light_keys: list[str]) -> tuple[GatherHits, np.ndarray]:
+    """The fibres the fragments' gather rays meet (gather.gather_hits; cached per scene and number
+    of directions) and what each light does at them, (L, GATHER_ROWS, S) (gather.neighbour_rows;
+    cached per light), computed where the cache does not have them."""
+    settings = scene.render
+    hits_key = _digest(key, settings.gather_directions, Path(gather_module.__file__).read_bytes())
+    row_keys = [_digest(k, hits_key) for k in light_keys]
+    stored = cache.load_arrays("gather", hits_key, require=GatherHits.FIELDS) if cache else None
+    hits = GatherHits(**{name: stored[name] for name in GatherHits.FIELDS}) if stored else None
+    rows = [None] * len(lights)
+    if hits is not None and cache:
+        for j, row_key in enumerate(row_keys):
+            stored = cache.load_arrays("gather_rows", row_key, require=("rows",))
+            if stored is not None and stored["rows"].shape == (GATHER_ROWS, len(hits.fragment)):
+                rows[j] = stored["rows"]
+    missing = [j for j, r in enumerate(rows) if r is None]
+    if not missing:
+        return hits, np.stack(rows)
+    g = loaded.groom()
+    fibres = FibreScene(g)
+    if hits is None:
+        origin = seen_surface(frags.position, frags.tangent, frags.diameter, to_camera)
+        with progress(f"gather rays of {len(frags.weight)} fragments in {settings.gather_directions} directions", is_big(g)):
+            hits = gather_hits(fibres, origin, frags.segment.astype(np.int64), frags.tangent.astype(np.float64), theta_r,
+                               settings.gather_directions)
+        if cache:
+            cache.save_arrays("gather", hits_key, **{name: getattr(hits, name) for name in GatherHits.FIELDS})
+
+    def rows_toward(j):
+        grid = shadow_grid(g, lights[j].direction, settings.shadow_resolution)
+        return neighbour_rows(fibres, grid, hits, lights[j].direction)
+
+    with progress(f"light at {len(hits.fragment)} gathered fibres for {len(missing)} light(s)", is_big(g)), \
+            ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        for j, r in zip(missing, pool.map(rows_toward, missing)):
+            rows[j] = r
+            if cache:
+                cache.save_arrays("gather_rows", row_keys[j], rows=r)
+    return hits, np.stack(rows)
 
 
 def seen_share(seen_across: np.ndarray) -> np.ndarray:

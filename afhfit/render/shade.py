@@ -8,6 +8,8 @@ light's RGB irradiance. Everything else was computed once by :func:`prepare_scen
 local devices the fragment axis is sharded (prepare_scene padded it with zero-weight fragments)
 and the per-device partial images are summed. render_passes_linear sums, in the same pass over
 the fragments, each single-scattering lobe lit directly and the multiple scattering apart.
+Where the scene gathers its multiple scattering (``[render] gather_directions``, gather.py), a
+fragment's radiance is its directly lit single scattering plus what it gathers (:func:`radiance`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
 
+from .gather import GatheredGeometry, gathered_multiple, gathers, slots_per_fragment
 from .prepare import FRAGMENT_AXIS, PreparedScene
 
 CHUNK_PAIRS = 1 << 14  # (fragment, light) pairs shaded together
@@ -32,8 +35,28 @@ def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: in
     (each device's sum differs).
     """
     table = shader.multiple_scattering_table(params) if table is None else table
-    shade = lambda chunk_geometry: shader.radiance(params, chunk_geometry, table)  # noqa: E731
+    shade = lambda chunk_geometry: radiance(shader, params, chunk_geometry, table)  # noqa: E731
     return chunked_sum(shade, 3, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+
+
+def fragment_geometry(geometry):
+    """The fragments' own ShadingGeometry, with or without gather directions."""
+    return geometry.fragment if isinstance(geometry, GatheredGeometry) else geometry
+
+
+def radiance(shader, params, geometry, table=None):
+    """shader.radiance at the fragments; where they gather (gather.py) and the shader has
+    multiple scattering, their directly lit single scattering plus the gathered multiple."""
+    if gathers(shader, params, geometry):
+        return shader.direct_single(params, geometry.fragment) + gathered_multiple(shader, params, geometry, table)
+    return shader.radiance(params, fragment_geometry(geometry), table)
+
+
+def multiple_radiance(shader, params, geometry, table=None):
+    """The part of :func:`radiance` beside the directly lit single scattering, or None."""
+    if gathers(shader, params, geometry):
+        return gathered_multiple(shader, params, geometry, table)
+    return shader.multiple_radiance(params, fragment_geometry(geometry), table)
 
 
 def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:
@@ -47,7 +70,7 @@ def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels:
     chunk is shaded after the scan.
     """
     count, lights = pixel.shape[0], irradiance.shape[0]
-    size = max(min(CHUNK_PAIRS // lights, count), 1)  # fragments per chunk
+    size = max(min(CHUNK_PAIRS // (lights * slots_per_fragment(geometry)), count), 1)  # fragments per chunk
     emission = jnp.tile(irradiance.T, (rows // 3, 1))[:, None, :]  # (rows, 1, L): each image's RGB
 
     @functools.partial(jax.checkpoint, static_argnums=(2,))
@@ -126,8 +149,8 @@ def pass_layout(shader, params, prepared: PreparedScene) -> tuple[tuple[str, ...
     one fragment, never computed)."""
     one = jax.tree.map(lambda a: a[:1], prepared.geometry)
     lobes = []  # filled while tracing: a dict that comes back through eval_shape has its keys sorted
-    jax.eval_shape(lambda g: lobes.extend(shader.direct_lobes(params, g)), one)
-    multiple = jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one)
+    jax.eval_shape(lambda g: lobes.extend(shader.direct_lobes(params, fragment_geometry(g))), one)
+    multiple = jax.eval_shape(lambda g: multiple_radiance(shader, params, g), one)
     return tuple(lobes), multiple is not None
 
 
@@ -149,9 +172,9 @@ def render_passes_linear(shader, params, prepared: PreparedScene) -> dict[str, j
         table = shader.multiple_scattering_table(params)
 
         def shade(g):
-            direct = shader.direct_lobes(params, g)
+            direct = shader.direct_lobes(params, fragment_geometry(g))
             parts = [direct[name] for name in lobes]
-            return jnp.concatenate(parts + [shader.multiple_radiance(params, g, table)] * has_multiple, axis=0)
+            return jnp.concatenate(parts + [multiple_radiance(shader, params, g, table)] * has_multiple, axis=0)
 
         return chunked_sum(shade, rows, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
 

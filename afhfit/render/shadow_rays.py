@@ -349,7 +349,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndarray, own_segment: np.ndarray,
                          start: np.ndarray | None = None, end: np.ndarray | None = None) -> np.ndarray:
-    """Whether rays from ``origin`` (N, 3) along the unit ``toward`` (3,), a light's, pass
+    """Whether rays from ``origin`` (N, 3) along the unit ``toward`` ((3,), a light's, or one per ray (N, 3)) pass
     through ``fibres`` without meeting another fibre over the stretch [start, end] of each ((N,)
     distances, default [0, inf)): the first other fibre each meets, (N,) segments (their first
     point's index), -1 where none. They step over the fibres they start in: their own
@@ -368,10 +368,10 @@ def cast_past_own_fibres(fibres: FibreScene, origin: np.ndarray, toward: np.ndar
     end = None if end is None else np.asarray(end, np.float64)
     own_strand_of = strand_of_point[own_segment]
     blockers = np.full(len(origin), -1, np.int64)
-    open_rays = coherent_order(origin, toward)
+    open_rays = coherent_order(origin, toward if toward.ndim == 1 else np.array([0.0, 0.0, 1.0]))  # rays spread: any frame
     for _ in range(MAX_STEPS):
         left = None if end is None else end[open_rays] - travelled[open_rays]
-        segment, distance = fibres.first_hits(origin[open_rays], toward, left)
+        segment, distance = fibres.first_hits(origin[open_rays], along[open_rays], left)
         blocked = segment >= 0
         segment, distance = np.maximum(segment, 0), distance.astype(np.float64)
         same_strand = blocked & (strand_of_point[segment] == own_strand_of[open_rays])

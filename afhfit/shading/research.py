@@ -331,7 +331,9 @@ def visibility_across(geom: ShadingGeometry):
     """V(h_j) at the quadrature's nodes (..., H): the share of the light reaching the parts of the
     fibre's width each node's cell lies in (``geom.lit_across``, by :func:`node_shares_of_parts`;
     the renderer casts a shadow ray from each part, from where the camera ray meets the fibre, as
-    Mitsuba's path tracer does)."""
+    Mitsuba's path tracer does). One part (lit_across (..., 1)) lights the whole width alike."""
+    if geom.lit_across.shape[-1] == 1:
+        return jnp.broadcast_to(geom.lit_across, geom.lit_across.shape[:-1] + (H_NODES,))
     return jnp.einsum("...q,qh->...h", geom.lit_across, jnp.asarray(_PART_OF_NODE, geom.lit_across.dtype))
 
 

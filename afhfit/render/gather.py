@@ -1,0 +1,262 @@
+"""The multiple scattering a fragment receives from the fibres around it, gathered over directions.
+
+Dual Scattering (shading/dual_scattering.py) estimates a point's multiple scattering from the
+fibres between it and the light and behind it, as if a dense volume of parallel fibres surrounded
+it. On a groom whose fibres hardly touch that premise fails: Mitsuba's multiple scattering there
+is mostly the second order (light scattered once by a neighbour, then by the point: 45-62% of it
+on the blond sparse wig, 77-83% on the brown one, by Mitsuba at max_depth 3 against 2), and Dual
+Scattering gave 0.69-1.65x of that order and 0.32-1.16x of the rest.
+
+With ``[render] gather_directions = K`` (0, the default: Dual Scattering at the fragment), the
+fragment's multiple scattering is a final gather instead. Rays from the fragment's surface (where
+the camera sees it, as the shadow rays start: shadow_rays.seen_surface) in K directions omega_k
+over the sphere, Fibonacci points turned by one of GATHER_ROTATIONS random rotations per fragment,
+find the fibre each meets first (Embree, shadow_rays.cast_past_own_fibres); that fibre's own
+radiance toward the fragment, under the light as its own shadow ray finds it and with its own
+Dual Scattering (its counts looked up in the light's grid at the hit), is the light arriving from
+omega_k, and the fragment scatters it toward the camera:
+
+    L_multiple(f, l) = sum_k (4 pi / K) S_f(omega_k, omega_r) cos(theta_k) L_l(hit_k, -omega_k).
+
+The neighbours' single scattering makes the second order exact but for the K samples; their Dual
+Scattering stands for the orders beyond. Measured against Mitsuba on the sparse wig (research
+shader at the references' material, K = 64, scratch of 2026-12-24): the gathered second order
+0.83-1.12x Mitsuba's, per light; the whole image's appearance error 0.019-0.053 (blond) and
+0.011-0.023 (brown) where Dual Scattering at the point gave 0.025-0.098 and 0.013-0.043. On the
+dense 100k wig it is no better (blond top 0.913 -> 0.842 of Mitsuba's whole image, low_right's
+appearance error 0.071 -> 0.052): there the neighbours' Dual Scattering carries most of it and
+falls short. So it stays a choice for sparse grooms. Its cost: K rays a fragment, K shadow rays a
+hit and light in the precompute, and per evaluation two shader evaluations a hit (the fragment's
+single scattering, the neighbour's radiance): about K / 2 times the fragment's own shading.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+from ..groom.strands import Groom, strand_random
+from ..shading.base import ShadingGeometry, broadcast_geometry, geometry
+from .geometry import angles
+from .shadow_rays import FibreScene, cast_past_own_fibres, first_blockers, inclination_per_turn2, ray_starts, seen_surface
+from .shadows import ShadowGrid, look_up_counts
+
+GATHER_SEED = 0  # the directions are fixed: the same samples every time, so a fit sees a smooth function
+GATHER_ROWS = 4  # one light's rows per hit: the grid's counts in front and behind, lit, inclination_per_turn2
+
+
+def gather_directions(tangent: np.ndarray, theta_r: np.ndarray, count: int, seed: int = GATHER_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` directions per fragment over the sphere, (F, count, 3) unit, and the solid angle
+    each stands for, (F, count): 1 / (count p(omega)), p the density they are drawn from.
+
+    Half are uniform (a Fibonacci spiral about the fibre, equal areas, its strata shifted and
+    spun at random per fragment); half lie
+    about the fibre's specular cone, theta = -theta_r (the inclination from which the fragment
+    scatters light toward the camera most: every lobe of a fibre peaks near it), theta normal
+    about it (CONE_SPREAD, truncated to [-pi/2, pi/2]) and the azimuth uniform, stratified in
+    both. Each is weighed by the mixture of the two densities (the balance heuristic), so the
+    weights stay below 8 pi / count wherever the cone sends few samples. Measured on the sparse
+    wig (research shader, blond, front light, 16 uniform directions): the hits' top 1% in the
+    fragment's own scattering held 17% of its sum, and those largest products lay 0.11 rad from
+    the cone (0.63 for all hits)."""
+    rng = np.random.default_rng(seed)
+    frames = fibre_frames(tangent, rng)
+    uniform_count = count - count // 2
+    cone_count = count // 2
+    i = np.arange(uniform_count) + rng.uniform(size=(len(tangent), 1))  # strata of z shifted per fragment: unbiased
+    z = 1.0 - 2.0 * i / uniform_count
+    ring = np.sqrt(np.maximum(1.0 - z * z, 0.0))
+    angle = math.pi * (1.0 + math.sqrt(5.0)) * i
+    uniform = np.stack([ring * np.cos(angle), ring * np.sin(angle), z], axis=-1)  # in the fibre's frame (z along t), spun per fragment
+    uniform = np.einsum("fkj,fij->fki", uniform, frames)
+    lower, upper = (_normal_cdf((edge + theta_r) / CONE_SPREAD) for edge in (-math.pi / 2, math.pi / 2))
+    strata = (np.arange(cone_count) + rng.uniform(size=(len(tangent), cone_count))) / max(cone_count, 1)
+    theta = -theta_r[:, None] + CONE_SPREAD * _normal_quantile(lower[:, None] + (upper - lower)[:, None] * strata)
+    theta = np.clip(theta, -math.pi / 2, math.pi / 2)
+    azimuth = 2.0 * math.pi * ((np.arange(cone_count) * GOLDEN + rng.uniform(size=(len(tangent), 1))) % 1.0)
+    local = np.stack([np.cos(theta) * np.cos(azimuth), np.cos(theta) * np.sin(azimuth), np.sin(theta)], axis=-1)
+    cone = np.einsum("fkj,fij->fki", local, frames)
+    directions = np.concatenate([uniform, cone], axis=1)
+    sin_theta = np.einsum("fki,fi->fk", directions, tangent)
+    density = (uniform_count * (1.0 / (4.0 * math.pi)) + cone_count * _cone_density(sin_theta, theta_r, lower, upper)) / count
+    return directions, 1.0 / (count * density)
+
+
+CONE_SPREAD = 0.35  # radians: the cone samples' spread in theta about -theta_r (longitudinal lobes of 0.1-0.3 rad)
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def fibre_frames(tangent: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(F, 3, 3): per fragment the columns (u, v, t), t its unit tangent and (u, v) its normal
+    plane turned by a random angle about t; a uniform direction set is also turned at random
+    (its third axis along t, spun about a random axis first, so that it is no grid)."""
+    t = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+    helper = np.where(np.abs(t[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    u = np.cross(helper, t)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(t, u)
+    spin = rng.uniform(0.0, 2.0 * math.pi, size=(len(t), 1))
+    u, v = np.cos(spin) * u + np.sin(spin) * v, -np.sin(spin) * u + np.cos(spin) * v
+    return np.stack([u, v, t], axis=-1)
+
+
+def _normal_cdf(x):
+    return ndtr(x)
+
+
+def _normal_quantile(p):
+    return ndtri(np.clip(p, 1e-12, 1.0 - 1e-12))
+
+
+def _cone_density(sin_theta, theta_r, lower, upper):
+    """The cone samples' density per solid angle at directions of inclination asin(sin_theta):
+    the truncated normal's density in theta over the 2 pi cos(theta) of solid angle per unit theta."""
+    theta = np.arcsin(np.clip(sin_theta, -1.0, 1.0))
+    x = (theta + theta_r[:, None]) / CONE_SPREAD
+    g = np.exp(-0.5 * x * x) / (math.sqrt(2.0 * math.pi) * CONE_SPREAD * (upper - lower)[:, None])
+    return g / (2.0 * math.pi * np.maximum(np.cos(theta), 1e-6))
+
+
+@dataclass(frozen=True)
+class GatherHits:
+    """The S fibres met by the fragments' gather rays: ``fragment`` (S,) and ``slot`` (S,), which
+    ray of which fragment; ``direction`` (S, 3) the ray's unit direction; ``solid_angle`` (S,)
+    what it stands for (gather_directions); ``segment`` (S,) the fibre met (its first point's
+    index); ``axis`` (S, 3) its axis point nearest the ray; ``surface`` (S, 3) float32 the point
+    of its surface facing the fragment, where its own shadow rays start; ``tangent`` (S, 3) its
+    unit axis; ``strand`` (S,) its strand."""
+
+    fragment: np.ndarray
+    slot: np.ndarray
+    direction: np.ndarray
+    solid_angle: np.ndarray
+    segment: np.ndarray
+    axis: np.ndarray
+    surface: np.ndarray
+    tangent: np.ndarray
+    strand: np.ndarray
+
+    FIELDS = ("fragment", "slot", "direction", "solid_angle", "segment", "axis", "surface", "tangent", "strand")
+
+
+def gather_hits(fibres: FibreScene, origin: np.ndarray, own_segment: np.ndarray, tangent: np.ndarray, theta_r: np.ndarray,
+                directions: int) -> GatherHits:
+    """The fibres the ``directions`` gather rays of each fragment (:func:`gather_directions`, from
+    its unit ``tangent`` (F, 3) and camera inclination ``theta_r`` (F,)) meet: from its ``origin``
+    (F, 3) (shadow_rays.seen_surface), stepping over its own fibre (``own_segment`` (F,)) as a
+    shadow ray does."""
+    groom = fibres.groom
+    rays, solid_angle = gather_directions(tangent, theta_r, directions)
+    parts = []
+    for k in range(directions):
+        segment = cast_past_own_fibres(fibres, origin, rays[:, k], own_segment)
+        met = np.flatnonzero(segment >= 0)
+        parts.append((met, np.full(len(met), k), rays[met, k], solid_angle[met, k], segment[met]))
+    fragment, slot, direction, weight, segment = (np.concatenate(x) for x in zip(*parts))
+    axis, hit_tangent = nearest_on_axis_to_ray(groom, origin[fragment], direction, segment)
+    surface = seen_surface(axis, hit_tangent, groom.diameters[segment], -direction)
+    return GatherHits(fragment, slot, direction, weight.astype(np.float32), segment, axis.astype(np.float32), surface,
+                      hit_tangent.astype(np.float32), fibres.strand_of_point[segment].astype(np.int32))
+
+
+def nearest_on_axis_to_ray(groom: Groom, origin: np.ndarray, direction: np.ndarray, segment: np.ndarray):
+    """The point of each ``segment``'s axis nearest the ray origin + s direction (the lines'
+    closest approach, clamped to the segment), and the segment's unit axis; (N, 3) each."""
+    p0 = groom.points[segment].astype(np.float64)
+    axis = groom.points[segment + 1] - p0
+    offset = origin - p0
+    along_ray, length2 = np.einsum("ij,ij->i", axis, direction), np.einsum("ij,ij->i", axis, axis)
+    ray_offset, axis_offset = np.einsum("ij,ij->i", offset, direction), np.einsum("ij,ij->i", axis, offset)
+    u = np.clip((axis_offset - along_ray * ray_offset) / np.maximum(length2 - along_ray**2, 1e-30), 0.0, 1.0)
+    return p0 + u[:, None] * axis, axis / np.sqrt(np.maximum(length2, 1e-30))[:, None]
+
+
+def neighbour_rows(fibres: FibreScene, grid: ShadowGrid, hits: GatherHits, light_direction: np.ndarray) -> np.ndarray:
+    """(GATHER_ROWS, S) float32 for one light: at each hit, the fibres in front of it and behind
+    it in the light's grid, whether its shadow ray toward the light leaves the groom (1) or not
+    (0), and its inclination_per_turn2 (shadow_rays.py): what its own shading needs."""
+    groom = fibres.groom
+    diameter = groom.diameters[hits.segment]
+    in_front, behind = look_up_counts(grid, grid.layout.grid_coordinates(hits.axis).T, hits.tangent, diameter)
+    blockers = first_blockers(fibres, light_direction, ray_starts(groom, hits.surface, hits.segment))
+    turn = inclination_per_turn2(groom, hits.tangent, -np.asarray(light_direction, np.float64), blockers[None],
+                                 np.ones((len(blockers), 1), np.float32))
+    return np.stack([in_front, behind, (blockers < 0).astype(np.float32), turn]).astype(np.float32)
+
+
+class GatheredGeometry(eqx.Module):
+    """A fragment's geometry and that of its K gather directions (module docstring).
+
+    ``fragment`` (F, L): the fragment itself, as without the gather; ``receiver`` (F, 1, K): the
+    fragment lit from each direction omega_k (theta_i its inclination); ``sender`` (F, L, K): the
+    fibre met there, lit by each light and seen from the fragment (theta_r toward -omega_k), with
+    one part of the width (lit_across (..., 1)); ``solid_angle`` (F, 1, K): 4 pi / K where the
+    direction meets a fibre, 0 where it leaves the groom."""
+
+    fragment: ShadingGeometry
+    receiver: ShadingGeometry
+    sender: ShadingGeometry
+    solid_angle: jax.Array
+
+
+def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.ndarray,
+                      hits: GatherHits, rows: np.ndarray, directions: int) -> GatheredGeometry:
+    """The :class:`GatheredGeometry` of F fragments (unit ``tangent`` and ``to_camera`` (F, 3),
+    their ``fragment`` geometry) under L lights toward ``to_lights`` (L, 3), from their ``hits``
+    and each light's :func:`neighbour_rows` ``rows`` (L, GATHER_ROWS, S); numpy arrays."""
+    count, lights = len(tangent), len(to_lights)
+    f, k = hits.fragment, hits.slot
+
+    def slots(values, fill, per_light=False):
+        """(S, ...) or (L, S) values into (F, 1 or L, K) slots, ``fill`` where no fibre is met."""
+        values = np.asarray(values, np.float32)
+        out = np.full((count, lights if per_light else 1, directions), fill, np.float32)
+        if per_light:
+            out[f, :, k] = values.T
+        else:
+            out[f, 0, k] = values
+        return out
+
+    theta_i, theta_r, phi = (np.asarray(a) for a in angles(jnp.asarray(tangent[f]), jnp.asarray(hits.direction, jnp.float32),
+                                                          jnp.asarray(to_camera[f])))
+    receiver = geometry(*(jnp.asarray(slots(a, 0.0)) for a in (theta_i, theta_r, phi)))
+    toward = jnp.asarray(to_lights, jnp.float32)
+    sent = [np.asarray(a) for a in angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(hits.direction, jnp.float32)[:, None])]
+    theta_i, theta_r, phi = (a.T for a in sent)  # (L, S)
+    in_front, behind, lit, turn = (rows[:, j] for j in range(GATHER_ROWS))
+    sender = geometry(*(jnp.asarray(slots(a, 0.0, True)) for a in (theta_i, theta_r, phi, in_front)),
+                      strand_random=jnp.asarray(slots(strand_random(hits.strand), 0.5)),
+                      hairs_behind=jnp.asarray(slots(behind, 0.0, True)),
+                      lit_across=jnp.asarray(slots(lit, 0.0, True))[..., None],
+                      inclination_per_turn2=jnp.asarray(slots(turn, 0.0, True)))
+    solid_angle = slots(hits.solid_angle, 0.0)
+    as_numpy = lambda g: jax.tree.map(np.asarray, broadcast_geometry(g))  # noqa: E731  (every leaf on the fragment axis)
+    return GatheredGeometry(fragment, as_numpy(receiver), as_numpy(sender), solid_angle)
+
+
+def gathers(shader, params, geom) -> bool:
+    """Whether ``geom`` holds gather directions and ``shader`` has multiple scattering to gather
+    (a shader without any, the production one, keeps its radiance as it is)."""
+    if not isinstance(geom, GatheredGeometry):
+        return False
+    one = jax.tree.map(lambda a: a[:1], geom.fragment)
+    return jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one) is not None
+
+
+def gathered_multiple(shader, params, geom: GatheredGeometry, table=None):
+    """L_multiple (module docstring), channels first (3, F, L): the neighbours' radiance (their
+    single and multiple scattering, shader.radiance) scattered by the fragment toward the camera."""
+    receiver = shader.single_scattering(params, geom.receiver) * geom.receiver.cos_theta_i  # (3, F, 1, K)
+    arriving = shader.radiance(params, geom.sender, table)  # (3, F, L, K)
+    return jnp.sum(receiver * arriving * geom.solid_angle, axis=-1)
+
+
+def slots_per_fragment(geom) -> int:
+    """K for a :class:`GatheredGeometry`, 1 for a fragment's own: how many shadings a fragment costs."""
+    return int(geom.solid_angle.shape[-1]) if isinstance(geom, GatheredGeometry) else 1
