@@ -8,10 +8,13 @@ renders. Each rung isolates one part of the transport:
   averaged over the fibre's width, on thousands of direction pairs (no image);
 - rung 1, isolated fibres: a sparse groom in which hardly any fibre shadows another, Mitsuba at
   max_depth 2 (direct) and full depth: the fibre function on the film, its cos factors, coverage,
-  and a multiple scattering that stays as small as the path tracer's;
+  and a multiple scattering that stays as small as the path tracer's; with Dual Scattering at the
+  point and again gathered from the fibres around (``--gather K``, render/gather.py:
+  transport_rung1_gathered.png);
 - rung 2, direct light on each bundled groom (``reference_images/<set>/direct/``, max_depth 2):
   shadowing;
-- rung 3, everything (the bundled full-depth references): multiple scattering;
+- rung 3, everything (the bundled full-depth references): multiple scattering, also gathered
+  (``--gather K``: transport_rung3_gathered.png, about 4 minutes a set more at K = 16);
 - rung 4, Dual Scattering's own volume: a uniform slab of straight parallel fibres (slab_groom),
   deep enough that little light passes through and wider than the view, under the lights that
   reach its face (facing_slab), Mitsuba at max_depth 2 and full depth. No clumps, no gaps but the
@@ -24,7 +27,7 @@ multiple parts apart (its render passes), and each rung draws reference | afhfit
 Rung 3 also splits the multiple scattering by the hair count toward the light (multiple_by_depth):
 where in depth Dual Scattering is too bright or too dark, and what putting that depth right buys.
 
-    python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3,4]
+    python benchmarks/bench_transport.py [--sets userstudy,brown] [--rungs 0,1,2,3,4] [--gather 16]
 
 Prints the tables, writes benchmarks/results/transport.json (the rungs and sets run replace their
 rows, the others are kept) and transport_rung<k>.png.
@@ -49,6 +52,7 @@ from afhfit.groom import load_groom
 from afhfit.io.images import read_reference
 from afhfit.io.presets import Preset
 from afhfit.render import pass_images, prepare_scene, without_stats
+from afhfit.render.gather import slots_per_fragment
 from afhfit.scene import scene_from_dict
 from afhfit.shading import shader_for
 from afhfit.reference.fibre import research_controls
@@ -147,9 +151,11 @@ def multiple_by_depth(ours: dict, direct: np.ndarray, full: np.ndarray, mask: np
     return rows
 
 
-def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
+def ladder_on_set(name: str, scene_path: Path, gather: int = 0) -> tuple[dict, dict]:
     """Rungs 2 and 3 on one bundled set: per light, direct against ``direct/`` and the whole image
-    against the full reference, with afhfit's multiple scattering against Mitsuba's full - direct."""
+    against the full reference, with afhfit's multiple scattering against Mitsuba's full - direct;
+    with ``gather`` > 0 also the whole image with the multiple scattering gathered over that many
+    directions (render/gather.py), in each row's "gathered"."""
     scene = afhfit.load_scene(scene_path)
     folder = ROOT / "reference_images" / name
     preset = research_preset(set_bsdf(name))
@@ -157,6 +163,12 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
     prepared = prepare_scene(scene)  # once: the passes are shaded with its counts, which split rung 3
     passes = research_passes(preset, prepared)
     seconds = time.perf_counter() - start
+    if gather:
+        start = time.perf_counter()
+        gathered = prepare_scene(dataclasses.replace(scene, render=dataclasses.replace(scene.render, gather_directions=gather)))
+        gathered_prepare_s = time.perf_counter() - start
+        gathered_passes = research_passes(preset, gathered)
+        gathered_s = time.perf_counter() - start - gathered_prepare_s
     cam = scene.camera
     rows, images = {}, {}
     for k, light in enumerate(scene.lights):
@@ -172,7 +184,15 @@ def ladder_on_set(name: str, scene_path: Path) -> tuple[dict, dict]:
             "multiple_by_depth": multiple_by_depth(ours, direct, full, mask, block_counts(prepared, k)),
         }
         images[light.name] = {"direct": (direct, ours["direct"]), "whole": (full, whole)}
-    return {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}, images
+        if gather:
+            ours = gathered_passes[light.name]
+            rows[light.name]["gathered"] = {"whole": compare(ours["direct"] + ours["multiple"], full, mask),
+                                            "multiple_ratio": compare(ours["multiple"], full - direct, mask)["ratio"]}
+            images[light.name]["gathered"] = (full, ours["direct"] + ours["multiple"])
+    result = {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}
+    if gather:
+        result.update(gather_directions=gather, gathered_prepare_s=gathered_prepare_s, gathered_render_s=gathered_s)
+    return result, images
 
 
 def scene_with_groom(groom_settings: dict, size: int):
@@ -226,9 +246,11 @@ def slab_scene(size: int, density: float):
     return dataclasses.replace(scene, lights=tuple(light for light in scene.lights if facing_slab(light))), slab_groom(density)
 
 
-def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict, dict]:
+def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int, gathered=None) -> tuple[dict, dict]:
     """Rungs 1 and 4: Mitsuba renders ``groom`` (max_depth 2 and full depth) beside afhfit's passes
-    over ``prepared`` (prepare_scene(scene, groom): it holds no material, so one serves every set).
+    over ``prepared`` (prepare_scene(scene, groom): it holds no material, so one serves every set),
+    and over ``gathered`` where given (the same with ``[render] gather_directions``: its whole
+    image and multiple scattering in each row's "gathered").
 
     Each reference is the mean of NOISE_PARTS renders of spp / NOISE_PARTS samples with seeds 0,
     1, ...: ``mitsuba_noise`` holds, per split, the standard error of the ratio (the parts' sums
@@ -245,6 +267,10 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict,
     start = time.perf_counter()
     passes = research_passes(preset, prepared)
     seconds = time.perf_counter() - start
+    if gathered is not None:
+        start = time.perf_counter()
+        gathered_passes = research_passes(preset, gathered)
+        gathered_s = time.perf_counter() - start
     rows, images, mitsuba_s = {}, {}, 0.0
     for light in scene.lights:
         start = time.perf_counter()
@@ -263,7 +289,20 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int) -> tuple[dict,
             "mitsuba_noise": {split: noise_of_mean(parts[depth], mask) for split, depth in (("direct", 2), ("whole", 32))},
         }
         images[light.name] = {"direct": (direct[..., :3], ours["direct"]), "whole": (full[..., :3], whole)}
-    return {"lights": rows, "render_s": seconds, "mitsuba_s": mitsuba_s, "preset": preset_values(preset)}, images
+        if gathered is not None:
+            ours = gathered_passes[light.name]
+            rows[light.name]["gathered"] = {"whole": compare(ours["direct"] + ours["multiple"], full[..., :3], mask),
+                                            "multiple_ratio": compare(ours["multiple"], full[..., :3] - direct[..., :3], mask)["ratio"]}
+            images[light.name]["gathered"] = (full[..., :3], ours["direct"] + ours["multiple"])
+    result = {"lights": rows, "render_s": seconds, "mitsuba_s": mitsuba_s, "preset": preset_values(preset)}
+    if gathered is not None:
+        result.update(gather_directions=gathered_directions(gathered), gathered_render_s=gathered_s)
+    return result, images
+
+
+def gathered_directions(prepared) -> int:
+    """K of a prepared scene that gathers its multiple scattering (render/gather.py)."""
+    return slots_per_fragment(prepared.geometry)
 
 
 def noise_of_mean(parts: list[np.ndarray], mask: np.ndarray) -> dict:
@@ -290,6 +329,13 @@ def print_set(name: str, result: dict) -> None:
                  f"+-{noise['whole']['ratio']:.3f} {noise['whole']['appearance_rmse']:.4f}") if noise else ""
         print(f"{light:12s} {d['ratio']:8.3f} {d['appearance_rmse']:8.4f} {w['ratio']:8.3f} "
               f"{w['appearance_rmse']:8.4f} {row['multiple_ratio']:9.3f}{noted}")
+    if "gather_directions" in result:
+        print(f"gathered over {result['gather_directions']} directions (render {result['gathered_render_s']:.1f} s"
+              + (f", precompute {result['gathered_prepare_s']:.1f} s" if "gathered_prepare_s" in result else "") + "): "
+              f"{'light':12s} {'whole':>8s} {'app.err':>8s} {'multiple':>9s}")
+        for light, row in result["lights"].items():
+            g = row["gathered"]
+            print(f"{'':>40s}{light:12s} {g['whole']['ratio']:8.3f} {g['whole']['appearance_rmse']:8.4f} {g['multiple_ratio']:9.3f}")
     if any("multiple_by_depth" in row for row in result["lights"].values()):
         bins = next(iter(result["lights"].values()))["multiple_by_depth"]
         heads = [f"n<{b['counts'][1]:g}" if b["counts"][1] else f"n>={b['counts'][0]:g}" for b in bins]
@@ -339,6 +385,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sparse-diameter", type=float, default=SPARSE_DIAMETER, help="rung 1: their diameter")
     parser.add_argument("--sparse-size", type=int, default=SPARSE_SIZE, help="rung 1: image size")
     parser.add_argument("--sparse-spp", type=int, default=1024, help="rung 1: Mitsuba samples per pixel (NOISE_PARTS renders)")
+    parser.add_argument("--gather", type=int, default=16, help="rungs 1 and 3: also with the multiple scattering gathered over this many directions (0: not)")
     parser.add_argument("--slab-density", type=float, default=60.0, help="rung 4: fibres crossed per unit length")
     parser.add_argument("--slab-size", type=int, default=96, help="rung 4: image size")
     parser.add_argument("--slab-spp", type=int, default=256, help="rung 4: Mitsuba samples per pixel (NOISE_PARTS renders)")
@@ -361,13 +408,19 @@ def main(argv=None) -> int:
         scene = sparse_scene(args.sparse_strands, args.sparse_diameter, args.sparse_size)
         groom = load_groom(scene.groom)
         prepared = prepare_scene(scene, groom)
+        gathered = None
+        if args.gather:
+            gathered = prepare_scene(dataclasses.replace(scene, render=dataclasses.replace(scene.render, gather_directions=args.gather)), groom)
         for name in args.sets.split(","):
             key = f"sparse-{name}"
-            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(set_bsdf(name), scene, groom, prepared, args.sparse_spp)
+            results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(set_bsdf(name), scene, groom, prepared, args.sparse_spp,
+                                                                                 gathered)
             results[key]["groom"] = {"strands": args.sparse_strands, "diameter": args.sparse_diameter,
                                      "size": args.sparse_size, "spp": args.sparse_spp}
             print_set(key, results[key])
         figure(images["rung1"], "direct", RESULTS / "transport_rung1.png")
+        if args.gather:
+            figure(images["rung1"], "gathered", RESULTS / "transport_rung1_gathered.png")
     if 4 in rungs:
         scene, groom = slab_scene(args.slab_size, args.slab_density)
         prepared = prepare_scene(scene, groom)
@@ -380,11 +433,13 @@ def main(argv=None) -> int:
         figure(images["rung4"], "whole", RESULTS / "transport_rung4.png")
     if rungs & {2, 3}:
         for name in args.sets.split(","):
-            results[name], images.setdefault("bundled", {})[name] = ladder_on_set(name, ROOT / SETS[name])
+            results[name], images.setdefault("bundled", {})[name] = ladder_on_set(name, ROOT / SETS[name], args.gather if 3 in rungs else 0)
             print_set(name, results[name])
         for rung, split in ((2, "direct"), (3, "whole")):
             if rung in rungs:
                 figure(images["bundled"], split, RESULTS / f"transport_rung{rung}.png")
+        if 3 in rungs and args.gather:
+            figure(images["bundled"], "gathered", RESULTS / "transport_rung3_gathered.png")
     stored.write_text(json.dumps(results, indent=2))
     return 0
 

@@ -6,7 +6,8 @@ wide, as on the 256 x 256 sets), lit from the front, the side and behind:
 
 - rung 1, a sparse wig (300 strands, hardly a fibre shadows another): the direct light (Mitsuba's
   max_depth 2) is the fibre function on the film, and the multiple scattering's share of the
-  light is the path tracer's (for blond hair it is a third to a half even here);
+  light is the path tracer's (for blond hair it is a third to a half even here), with Dual
+  Scattering at the point and gathered from the fibres around;
 - rungs 2 and 3, a dense wig (8000 strands): the direct light with its shadows, and the whole image.
 
 Each bound says what was measured (2026-12-18, with every part of the fibre's width lit and seen
@@ -36,55 +37,59 @@ LIGHTS = {  # the default scene's front, right and back lights (direction of tra
     "back": [0.0, -0.35, 1.0],
 }
 COVERED = 0.5
+GATHERED = 16  # gather directions of the sparse wig's second render
 
 
-def wig_scene(strands: int):
+def wig_scene(strands: int, gather: int = 0):
     return scene_from_dict({
         "camera": {"origin": [0.0, 0.4, 9.0], "target": [0.0, -0.55, 0.0], "up": [0, 1, 0], "fov": 30.0,
                    "width": SIZE, "height": SIZE},
         "groom": {"path": "procedural:wig", "strands": strands, "diameter": 0.02},
         "light": [{"name": name, "direction": direction, "irradiance": [10.0, 10.0, 10.0]}
                   for name, direction in LIGHTS.items()],
-        "render": {"cache": False},
+        "render": {"cache": False, "gather_directions": gather},
     })
 
 
-def ladder(strands: int, spp: int) -> dict:
-    """Per light: afhfit's direct and whole mean over the hair, divided by Mitsuba's, and
-    Mitsuba's multiple-scattering share of the whole."""
+def ladder(strands: int, spp: int, gathers=(0,)) -> dict:
+    """Per number of gather directions (0: Dual Scattering at the point) and light: afhfit's
+    direct and whole mean over the hair, divided by Mitsuba's, and both multiple-scattering
+    shares of the whole."""
     scene = wig_scene(strands)
     groom = load_groom(scene.groom)
-    passes = afhfit.render_passes(scene, Preset("research", params_from_values(research_controls(BLOND_HAIR), "Mitsuba")))
-    out = {}
+    preset = Preset("research", params_from_values(research_controls(BLOND_HAIR), "Mitsuba"))
+    passes = {gather: afhfit.render_passes(wig_scene(strands, gather), preset) for gather in gathers}
+    out = {gather: {} for gather in gathers}
     for light in scene.lights:
         direct, full = (render_reference(scene, groom, light, bsdf=BLOND_HAIR, spp=spp, max_depth=depth,
                                          variant="scalar_rgb", seed=1) for depth in (2, 32))
-        ours = passes[light.name]
-        hair = (full[..., 3] >= COVERED) & (ours["A"] >= COVERED)
-        theirs_direct, theirs_full = direct[hair, :3].sum(), full[hair, :3].sum()
-        out[light.name] = {
-            "direct": ours["direct"][hair].sum() / theirs_direct,
-            "whole": (ours["direct"] + ours["multiple"])[hair].sum() / theirs_full,
-            "mitsuba_multiple_share": 1.0 - theirs_direct / theirs_full,
-            "afhfit_multiple_share": ours["multiple"][hair].sum() / (ours["direct"] + ours["multiple"])[hair].sum(),
-        }
+        for gather in gathers:
+            ours = passes[gather][light.name]
+            hair = (full[..., 3] >= COVERED) & (ours["A"] >= COVERED)
+            theirs_direct, theirs_full = direct[hair, :3].sum(), full[hair, :3].sum()
+            out[gather][light.name] = {
+                "direct": ours["direct"][hair].sum() / theirs_direct,
+                "whole": (ours["direct"] + ours["multiple"])[hair].sum() / theirs_full,
+                "mitsuba_multiple_share": 1.0 - theirs_direct / theirs_full,
+                "afhfit_multiple_share": ours["multiple"][hair].sum() / (ours["direct"] + ours["multiple"])[hair].sum(),
+            }
     return out
 
 
 @pytest.fixture(scope="module")
 def sparse():
-    return ladder(300, spp=256)
+    return ladder(300, spp=256, gathers=(0, GATHERED))
 
 
 @pytest.fixture(scope="module")
 def dense():
-    return ladder(8000, spp=128)
+    return ladder(8000, spp=128)[0]
 
 
 @pytest.mark.parametrize("light", LIGHTS)
 def test_rung1_isolated_fibres_direct_light(sparse, light):
     """Measured 0.99 (front), 1.00 (right), 1.08 (back)."""
-    assert 0.93 < sparse[light]["direct"] < 1.12, sparse[light]
+    assert 0.93 < sparse[0][light]["direct"] < 1.12, sparse[0][light]
 
 
 @pytest.mark.parametrize("light", LIGHTS)
@@ -94,9 +99,22 @@ def test_rung1_multiple_scattering_as_much_as_the_path_tracer_s(sparse, light):
     dense volume behind every point gave several times the direct light here. Measured 0.42 /
     0.64 / 0.40 against 0.31 / 0.61 / 0.53 (2026-12-18); 0.41 / 0.66 / 0.44 with T_f averaged
     over the counts that occur."""
-    row = sparse[light]
+    row = sparse[0][light]
     assert abs(row["afhfit_multiple_share"] - row["mitsuba_multiple_share"]) < 0.15, row
     assert 0.8 < row["whole"] < 1.2, row
+
+
+@pytest.mark.parametrize("light", LIGHTS)
+def test_rung1_gathered_multiple_scattering(sparse, light):
+    """Gathered from the fibres around (render/gather.py), the multiple scattering's share is the
+    path tracer's within 0.07 and the whole image within 7%; the direct light is as without.
+    Measured (2026-12-24): whole 1.038 / 1.035 / 0.975, shares 0.328 / 0.620 / 0.483 against
+    Mitsuba's 0.311 / 0.608 / 0.531, where Dual Scattering at the point gave 1.084 / 1.104 /
+    0.936 and 0.357 / 0.644 / 0.462."""
+    row, plain = sparse[GATHERED][light], sparse[0][light]
+    assert abs(row["direct"] - plain["direct"]) < 1e-4, (row, plain)
+    assert abs(row["afhfit_multiple_share"] - row["mitsuba_multiple_share"]) < 0.07, row
+    assert 0.93 < row["whole"] < 1.07, row
 
 
 def test_rung2_direct_light_from_the_camera_s_side(dense):

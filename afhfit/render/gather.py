@@ -10,25 +10,34 @@ Scattering gave 0.69-1.65x of that order and 0.32-1.16x of the rest.
 With ``[render] gather_directions = K`` (0, the default: Dual Scattering at the fragment), the
 fragment's multiple scattering is a final gather instead. Rays from the fragment's surface (where
 the camera sees it, as the shadow rays start: shadow_rays.seen_surface) in K directions omega_k
-over the sphere, Fibonacci points turned by one of GATHER_ROTATIONS random rotations per fragment,
-find the fibre each meets first (Embree, shadow_rays.cast_past_own_fibres); that fibre's own
+over the sphere, each standing for a solid angle w_k (:func:`gather_directions`), find the fibre
+each meets first (Embree, shadow_rays.cast_past_own_fibres); that fibre's own
 radiance toward the fragment, under the light as its own shadow ray finds it and with its own
 Dual Scattering (its counts looked up in the light's grid at the hit), is the light arriving from
 omega_k, and the fragment scatters it toward the camera:
 
-    L_multiple(f, l) = sum_k (4 pi / K) S_f(omega_k, omega_r) cos(theta_k) L_l(hit_k, -omega_k).
+    L_multiple(f, l) = sum_k w_k S_f(omega_k, omega_r) cos(theta_k) L_l(hit_k, -omega_k).
 
 The neighbours' single scattering makes the second order exact but for the K samples; their Dual
-Scattering stands for the orders beyond. Measured against Mitsuba on the sparse wig (research
-shader at the references' material, K = 64, scratch of 2026-12-24): the gathered second order
-0.83-1.12x Mitsuba's, per light; the whole image's appearance error 0.019-0.053 (blond) and
-0.011-0.023 (brown) where Dual Scattering at the point gave 0.025-0.098 and 0.013-0.043. On the
-dense 100k wig it is no better (blond top 0.913 -> 0.842 of Mitsuba's whole image, low_right's
-appearance error 0.071 -> 0.052): there the neighbours' Dual Scattering carries most of it and
-falls short. So it stays a choice for sparse grooms. Its cost: K rays a fragment, K shadow rays a
-hit and light in the precompute, and per evaluation two shader evaluations a hit (the fragment's
-single scattering, the neighbour's radiance): about K / 2 times the fragment's own shading.
-"""
+Scattering stands for the orders beyond. The integrand is two peaked lobes (the fragment's toward
+the camera, the neighbour's toward the fragment): over uniform directions the top 1% of 16 a
+fragment held 40% of the sum and the image's mean moved by 20% from one set of turns to the next,
+so half the directions lie about the fibre's specular cone (:func:`gather_directions`), which
+brings that to 1-3%.
+
+Measured against Mitsuba on rung 1's sparse wig (benchmarks/bench_transport.py --rungs 1,
+research shader at the references' material, K = 16, 2026-12-24): whole image 0.894-1.061 of
+Mitsuba's, appearance error 0.020-0.049 (blond), 0.986-1.016 and 0.010-0.020 (brown), where Dual
+Scattering at the point gives 0.780-1.183 (0.025-0.098) and 0.956-1.076 (0.013-0.043). An
+exact second order alone (the neighbours' direct light; scratch, K = 64) is 0.83-1.12x Mitsuba's
+max_depth 3 less 2, per light. On the dense 100k wig a gather of K = 32 uniform directions with
+the neighbours' Dual Scattering was no better than Dual Scattering at the point (blond top
+0.913 -> 0.842 of the whole image; low_right's appearance error 0.071 -> 0.052): there the
+neighbours' Dual Scattering carries two thirds of it and falls short. So it is a choice for
+sparse grooms, off by default. Its cost: K rays a fragment and a shadow ray per hit and light in
+the precompute (3.4 s on the sparse wig at K = 16), and per evaluation two shader evaluations a
+hit (the fragment's single scattering, the neighbour's radiance): the sparse wig's eight lights
+render in 6.3 s against 0.5 s (brown)."""
 
 from __future__ import annotations
 
@@ -196,7 +205,7 @@ class GatheredGeometry(eqx.Module):
     ``fragment`` (F, L): the fragment itself, as without the gather; ``receiver`` (F, 1, K): the
     fragment lit from each direction omega_k (theta_i its inclination); ``sender`` (F, L, K): the
     fibre met there, lit by each light and seen from the fragment (theta_r toward -omega_k), with
-    one part of the width (lit_across (..., 1)); ``solid_angle`` (F, 1, K): 4 pi / K where the
+    one part of the width (lit_across (..., 1)); ``solid_angle`` (F, 1, K): w_k where the
     direction meets a fibre, 0 where it leaves the groom."""
 
     fragment: ShadingGeometry
