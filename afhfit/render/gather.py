@@ -30,18 +30,22 @@ research shader at the references' material, K = 16, 2026-12-24): whole image 0.
 Mitsuba's, appearance error 0.020-0.049 (blond), 0.986-1.016 and 0.010-0.020 (brown), where Dual
 Scattering at the point gives 0.780-1.183 (0.025-0.098) and 0.956-1.076 (0.013-0.043). An
 exact second order alone (the neighbours' direct light; scratch, K = 64) is 0.83-1.12x Mitsuba's
-max_depth 3 less 2, per light. On the dense 100k wig a gather of K = 32 uniform directions with
-the neighbours' Dual Scattering was no better than Dual Scattering at the point (blond top
-0.913 -> 0.842 of the whole image; low_right's appearance error 0.071 -> 0.052): there the
-neighbours' Dual Scattering carries two thirds of it and falls short. So it is a choice for
-sparse grooms, off by default. Its cost: K rays a fragment and a shadow ray per hit and light in
-the precompute (3.4 s on the sparse wig at K = 16), and per evaluation two shader evaluations a
-hit (the fragment's single scattering, the neighbour's radiance): the sparse wig's eight lights
-render in 6.3 s against 0.5 s (brown)."""
+max_depth 3 less 2, per light. On the dense 100k wig (rung 3, --rungs 2,3 --gather 16): blond 0.939-1.114, appearance error
+0.017-0.038, every light within 0.04 (Dual Scattering at the point: 0.913-1.093, 0.022-0.071;
+low_right 0.071 -> 0.038), right and top_back 1.114 and 1.102 (1.093, 1.049); brown
+0.950-1.043, 0.008-0.016 (0.972-1.048, 0.009-0.029). (A first trial with 32 uniform directions
+had put blond top at 0.842: the noise above.) Its cost is why it is off by default: K rays a
+fragment and a shadow ray per hit and light in the precompute (sparse wig 3.4 s at K = 16; the
+100k wig 52-55 s more for eight lights, 4.2M hits), and per evaluation two shader evaluations a
+hit (the fragment's single scattering, the neighbour's radiance): eight lights of the sparse wig
+render in 6.3 s against 0.5 s (brown), of the 100k wig in 103-105 s against 5-16 s, and a fit
+costs as many times more."""
 
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import equinox as eqx
@@ -58,6 +62,8 @@ from .shadows import ShadowGrid, look_up_counts
 
 GATHER_SEED = 0  # the directions are fixed: the same samples every time, so a fit sees a smooth function
 GATHER_ROWS = 4  # one light's rows per hit: the grid's counts in front and behind, lit, inclination_per_turn2
+CONE_SPREAD = 0.35  # radians: the cone samples' spread in theta about -theta_r (longitudinal lobes of 0.1-0.3 rad)
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # azimuth step of the cone samples
 
 
 def gather_directions(tangent: np.ndarray, theta_r: np.ndarray, count: int, seed: int = GATHER_SEED) -> tuple[np.ndarray, np.ndarray]:
@@ -65,12 +71,12 @@ def gather_directions(tangent: np.ndarray, theta_r: np.ndarray, count: int, seed
     each stands for, (F, count): 1 / (count p(omega)), p the density they are drawn from.
 
     Half are uniform (a Fibonacci spiral about the fibre, equal areas, its strata shifted and
-    spun at random per fragment); half lie
-    about the fibre's specular cone, theta = -theta_r (the inclination from which the fragment
+    spun at random per fragment); half lie about the fibre's specular cone, theta = -theta_r
+    (the inclination from which the fragment
     scatters light toward the camera most: every lobe of a fibre peaks near it), theta normal
     about it (CONE_SPREAD, truncated to [-pi/2, pi/2]) and the azimuth uniform, stratified in
-    both. Each is weighed by the mixture of the two densities (the balance heuristic), so the
-    weights stay below 8 pi / count wherever the cone sends few samples. Measured on the sparse
+    both. Each is weighed by the mixture of the two densities (the balance heuristic), so no
+    weight exceeds 4 pi over the number of uniform directions, wherever the cone sends few. Measured on the sparse
     wig (research shader, blond, front light, 16 uniform directions): the hits' top 1% in the
     fragment's own scattering held 17% of its sum, and those largest products lay 0.11 rad from
     the cone (0.63 for all hits)."""
@@ -84,9 +90,9 @@ def gather_directions(tangent: np.ndarray, theta_r: np.ndarray, count: int, seed
     angle = math.pi * (1.0 + math.sqrt(5.0)) * i
     uniform = np.stack([ring * np.cos(angle), ring * np.sin(angle), z], axis=-1)  # in the fibre's frame (z along t), spun per fragment
     uniform = np.einsum("fkj,fij->fki", uniform, frames)
-    lower, upper = (_normal_cdf((edge + theta_r) / CONE_SPREAD) for edge in (-math.pi / 2, math.pi / 2))
+    lower, upper = (ndtr((edge + theta_r) / CONE_SPREAD) for edge in (-math.pi / 2, math.pi / 2))
     strata = (np.arange(cone_count) + rng.uniform(size=(len(tangent), cone_count))) / max(cone_count, 1)
-    theta = -theta_r[:, None] + CONE_SPREAD * _normal_quantile(lower[:, None] + (upper - lower)[:, None] * strata)
+    theta = -theta_r[:, None] + CONE_SPREAD * ndtri(np.clip(lower[:, None] + (upper - lower)[:, None] * strata, 1e-12, 1.0 - 1e-12))
     theta = np.clip(theta, -math.pi / 2, math.pi / 2)
     azimuth = 2.0 * math.pi * ((np.arange(cone_count) * GOLDEN + rng.uniform(size=(len(tangent), 1))) % 1.0)
     local = np.stack([np.cos(theta) * np.cos(azimuth), np.cos(theta) * np.sin(azimuth), np.sin(theta)], axis=-1)
@@ -97,14 +103,9 @@ def gather_directions(tangent: np.ndarray, theta_r: np.ndarray, count: int, seed
     return directions, 1.0 / (count * density)
 
 
-CONE_SPREAD = 0.35  # radians: the cone samples' spread in theta about -theta_r (longitudinal lobes of 0.1-0.3 rad)
-GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
-
-
 def fibre_frames(tangent: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(F, 3, 3): per fragment the columns (u, v, t), t its unit tangent and (u, v) its normal
-    plane turned by a random angle about t; a uniform direction set is also turned at random
-    (its third axis along t, spun about a random axis first, so that it is no grid)."""
+    plane, turned by a random angle about t."""
     t = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
     helper = np.where(np.abs(t[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     u = np.cross(helper, t)
@@ -113,14 +114,6 @@ def fibre_frames(tangent: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     spin = rng.uniform(0.0, 2.0 * math.pi, size=(len(t), 1))
     u, v = np.cos(spin) * u + np.sin(spin) * v, -np.sin(spin) * u + np.cos(spin) * v
     return np.stack([u, v, t], axis=-1)
-
-
-def _normal_cdf(x):
-    return ndtr(x)
-
-
-def _normal_quantile(p):
-    return ndtri(np.clip(p, 1e-12, 1.0 - 1e-12))
 
 
 def _cone_density(sin_theta, theta_r, lower, upper):
@@ -162,15 +155,18 @@ def gather_hits(fibres: FibreScene, origin: np.ndarray, own_segment: np.ndarray,
     shadow ray does."""
     groom = fibres.groom
     rays, solid_angle = gather_directions(tangent, theta_r, directions)
-    parts = []
-    for k in range(directions):
+
+    def slot(k):  # Embree releases the GIL: the slots' rays are cast on every core
         segment = cast_past_own_fibres(fibres, origin, rays[:, k], own_segment)
         met = np.flatnonzero(segment >= 0)
-        parts.append((met, np.full(len(met), k), rays[met, k], solid_angle[met, k], segment[met]))
-    fragment, slot, direction, weight, segment = (np.concatenate(x) for x in zip(*parts))
+        return met, np.full(len(met), k), rays[met, k], solid_angle[met, k], segment[met]
+
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        parts = list(pool.map(slot, range(directions)))
+    fragment, slot_of, direction, weight, segment = (np.concatenate(x) for x in zip(*parts))
     axis, hit_tangent = nearest_on_axis_to_ray(groom, origin[fragment], direction, segment)
     surface = seen_surface(axis, hit_tangent, groom.diameters[segment], -direction)
-    return GatherHits(fragment, slot, direction, weight.astype(np.float32), segment, axis.astype(np.float32), surface,
+    return GatherHits(fragment, slot_of, direction, weight.astype(np.float32), segment, axis.astype(np.float32), surface,
                       hit_tangent.astype(np.float32), fibres.strand_of_point[segment].astype(np.int32))
 
 
