@@ -15,7 +15,7 @@ from afhfit.fit.params import parametrisation
 from afhfit.io.presets import default_preset
 from afhfit.reference import BLOND_HAIR
 from afhfit.reference.fibre import research_controls
-from afhfit.render import prepare_scene, render_linear, render_passes_linear
+from afhfit.render import lights_of, prepare_scene, render_linear, render_passes_linear
 from afhfit.render.gather import GatheredGeometry, gather_directions
 from afhfit.scene import scene_from_dict
 from afhfit.shading import shader_for
@@ -90,6 +90,13 @@ def test_gathered_fragments_shade_their_own_direct_light_as_before(two_fibres):
     assert float(jnp.sum(gathered["multiple"])) > 0
     np.testing.assert_allclose(gathered["direct"] + gathered["multiple"], render_linear(shader, params, two_fibres[24]),
                                rtol=1e-4, atol=1e-6)
+
+
+def test_a_light_of_a_gathered_scene_renders_alone_as_with_the_others(two_fibres):
+    shader, params = blond_research()
+    both = render_linear(shader, params, two_fibres[24])
+    side = render_linear(shader, params, lights_of(two_fibres[24], ["side"]))
+    np.testing.assert_allclose(side[0], both[1], rtol=1e-5, atol=1e-7)
 
 
 def test_one_fibre_alone_gathers_nothing():

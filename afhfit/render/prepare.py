@@ -53,7 +53,9 @@ class PreparedScene(eqx.Module):
     count with zero-weight ones) and their geometry under each of L lights.
 
     ``pixel`` is sorted ascending (row * width + col); ``geometry`` holds (F, L) arrays (theta_r
-    and strand_random (F, 1)); ``irradiance`` is (L, 3); ``alpha`` (H, W) is the hair coverage.
+    and strand_random (F, 1)), or where the scene gathers its multiple scattering a
+    gather.GatheredGeometry (the same, and (F, L or 1, K) for its K directions); ``irradiance``
+    is (L, 3); ``alpha`` (H, W) is the hair coverage.
     """
 
     pixel: jax.Array
