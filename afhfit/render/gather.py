@@ -230,7 +230,8 @@ def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera:
 
     theta_i, theta_r, phi = (np.asarray(a) for a in angles(jnp.asarray(tangent[f]), jnp.asarray(hits.direction, jnp.float32),
                                                           jnp.asarray(to_camera[f])))
-    receiver = geometry(*(jnp.asarray(slots(a, 0.0)) for a in (theta_i, theta_r, phi)))
+    own_random = np.broadcast_to(np.asarray(fragment.strand_random, np.float32)[..., None], (count, 1, directions))  # its glints
+    receiver = geometry(*(jnp.asarray(slots(a, 0.0)) for a in (theta_i, theta_r, phi)), strand_random=jnp.asarray(own_random))
     toward = jnp.asarray(to_lights, jnp.float32)
     sent = [np.asarray(a) for a in angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(hits.direction, jnp.float32)[:, None])]
     theta_i, theta_r, phi = (a.T for a in sent)  # (L, S)
