@@ -99,6 +99,14 @@ def test_a_light_of_a_gathered_scene_renders_alone_as_with_the_others(two_fibres
     np.testing.assert_allclose(side[0], both[1], rtol=1e-5, atol=1e-7)
 
 
+def test_a_shader_without_multiple_scattering_renders_as_without_the_gather(two_fibres):
+    """The production shader has no multiple scattering to gather: its images are the same."""
+    preset = default_preset("production")
+    shader = shader_for("production", preset.params)
+    without, gathered = (render_linear(shader, preset.params, two_fibres[g]) for g in (0, 24))
+    np.testing.assert_array_equal(np.asarray(gathered), np.asarray(without))
+
+
 def test_one_fibre_alone_gathers_nothing():
     """No fibre around: every gather ray leaves the groom, so no multiple scattering at all
     (Dual Scattering, too, has none to give: no fibre in front or behind)."""
