@@ -165,7 +165,7 @@ def ladder_on_set(name: str, scene_path: Path, gather: int = 0) -> tuple[dict, d
     seconds = time.perf_counter() - start
     if gather:
         start = time.perf_counter()
-        gathered = prepare_scene(dataclasses.replace(scene, render=dataclasses.replace(scene.render, gather_directions=gather)))
+        gathered = prepare_scene(gathered_scene(scene, gather))
         gathered_prepare_s = time.perf_counter() - start
         gathered_passes = research_passes(preset, gathered)
         gathered_s = time.perf_counter() - start - gathered_prepare_s
@@ -185,10 +185,7 @@ def ladder_on_set(name: str, scene_path: Path, gather: int = 0) -> tuple[dict, d
         }
         images[light.name] = {"direct": (direct, ours["direct"]), "whole": (full, whole)}
         if gather:
-            ours = gathered_passes[light.name]
-            rows[light.name]["gathered"] = {"whole": compare(ours["direct"] + ours["multiple"], full, mask),
-                                            "multiple_ratio": compare(ours["multiple"], full - direct, mask)["ratio"]}
-            images[light.name]["gathered"] = (full, ours["direct"] + ours["multiple"])
+            rows[light.name]["gathered"], images[light.name]["gathered"] = gathered_row(gathered_passes[light.name], direct, full, mask)
     result = {"lights": rows, "render_s": seconds, "preset": preset_values(preset)}
     if gather:
         result.update(gather_directions=gather, gathered_prepare_s=gathered_prepare_s, gathered_render_s=gathered_s)
@@ -290,19 +287,24 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int, gathered=None)
         }
         images[light.name] = {"direct": (direct[..., :3], ours["direct"]), "whole": (full[..., :3], whole)}
         if gathered is not None:
-            ours = gathered_passes[light.name]
-            rows[light.name]["gathered"] = {"whole": compare(ours["direct"] + ours["multiple"], full[..., :3], mask),
-                                            "multiple_ratio": compare(ours["multiple"], full[..., :3] - direct[..., :3], mask)["ratio"]}
-            images[light.name]["gathered"] = (full[..., :3], ours["direct"] + ours["multiple"])
+            rows[light.name]["gathered"], images[light.name]["gathered"] = gathered_row(gathered_passes[light.name], direct[..., :3],
+                                                                                        full[..., :3], mask)
     result = {"lights": rows, "render_s": seconds, "mitsuba_s": mitsuba_s, "preset": preset_values(preset)}
     if gathered is not None:
-        result.update(gather_directions=gathered_directions(gathered), gathered_render_s=gathered_s)
+        result.update(gather_directions=slots_per_fragment(gathered.geometry), gathered_render_s=gathered_s)
     return result, images
 
 
-def gathered_directions(prepared) -> int:
-    """K of a prepared scene that gathers its multiple scattering (render/gather.py)."""
-    return slots_per_fragment(prepared.geometry)
+def gathered_scene(scene, directions: int):
+    """``scene`` with its multiple scattering gathered over ``directions`` (render/gather.py)."""
+    return dataclasses.replace(scene, render=dataclasses.replace(scene.render, gather_directions=directions))
+
+
+def gathered_row(ours: dict, direct: np.ndarray, full: np.ndarray, mask: np.ndarray) -> tuple[dict, tuple]:
+    """A light's gathered whole image and multiple scattering against Mitsuba's, and its figure pair."""
+    whole = ours["direct"] + ours["multiple"]
+    row = {"whole": compare(whole, full, mask), "multiple_ratio": compare(ours["multiple"], full - direct, mask)["ratio"]}
+    return row, (full, whole)
 
 
 def noise_of_mean(parts: list[np.ndarray], mask: np.ndarray) -> dict:
@@ -410,7 +412,7 @@ def main(argv=None) -> int:
         prepared = prepare_scene(scene, groom)
         gathered = None
         if args.gather:
-            gathered = prepare_scene(dataclasses.replace(scene, render=dataclasses.replace(scene.render, gather_directions=args.gather)), groom)
+            gathered = prepare_scene(gathered_scene(scene, args.gather), groom)
         for name in args.sets.split(","):
             key = f"sparse-{name}"
             results[key], images.setdefault("rung1", {})[key] = ladder_on_groom(set_bsdf(name), scene, groom, prepared, args.sparse_spp,

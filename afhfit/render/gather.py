@@ -55,10 +55,10 @@ import numpy as np
 from scipy.special import ndtr, ndtri
 
 from ..groom.strands import Groom, strand_random
-from ..shading.base import ShadingGeometry, broadcast_geometry, geometry
+from ..shading.base import ShadingGeometry, geometry
 from .geometry import angles
 from .shadow_rays import FibreScene, cast_past_own_fibres, first_blockers, inclination_per_turn2, ray_starts, seen_surface
-from .shadows import ShadowGrid, look_up_counts
+from .shadows import ShadowGrid, light_frame, look_up_counts
 
 GATHER_SEED = 0  # the directions are fixed: the same samples every time, so a fit sees a smooth function
 GATHER_ROWS = 4  # one light's rows per hit: the grid's counts in front and behind, lit, inclination_per_turn2
@@ -105,12 +105,8 @@ def gather_directions(tangent: np.ndarray, theta_r: np.ndarray, count: int, seed
 
 def fibre_frames(tangent: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(F, 3, 3): per fragment the columns (u, v, t), t its unit tangent and (u, v) its normal
-    plane, turned by a random angle about t."""
-    t = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
-    helper = np.where(np.abs(t[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    u = np.cross(helper, t)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(t, u)
+    plane (shadows.light_frame), turned by a random angle about t."""
+    u, v, t = np.moveaxis(light_frame(tangent), -2, 0)
     spin = rng.uniform(0.0, 2.0 * math.pi, size=(len(t), 1))
     u, v = np.cos(spin) * u + np.sin(spin) * v, -np.sin(spin) * u + np.cos(spin) * v
     return np.stack([u, v, t], axis=-1)
@@ -201,7 +197,8 @@ class GatheredGeometry(eqx.Module):
     ``fragment`` (F, L): the fragment itself, as without the gather; ``receiver`` (F, 1, K): the
     fragment lit from each direction omega_k (theta_i its inclination); ``sender`` (F, L, K): the
     fibre met there, lit by each light and seen from the fragment (theta_r toward -omega_k), with
-    one part of the width (lit_across (..., 1)); ``solid_angle`` (F, 1, K): w_k where the
+    one part of the width (lit_across (..., 1)) and its strand's glint angle (F, 1, K);
+    ``solid_angle`` (F, 1, K): w_k where the
     direction meets a fibre, 0 where it leaves the groom."""
 
     fragment: ShadingGeometry
@@ -231,7 +228,10 @@ def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera:
     theta_i, theta_r, phi = (np.asarray(a) for a in angles(jnp.asarray(tangent[f]), jnp.asarray(hits.direction, jnp.float32),
                                                           jnp.asarray(to_camera[f])))
     own_random = np.broadcast_to(np.asarray(fragment.strand_random, np.float32)[..., None], (count, 1, directions))  # its glints
-    receiver = geometry(*(jnp.asarray(slots(a, 0.0)) for a in (theta_i, theta_r, phi)), strand_random=jnp.asarray(own_random))
+    none = np.zeros((count, 1, directions), np.float32)  # what the fragment's single scattering does not use
+    receiver = geometry(*(jnp.asarray(slots(a, 0.0)) for a in (theta_i, theta_r, phi)), hair_count=none,
+                        strand_random=jnp.asarray(own_random), hairs_behind=none, lit_across=(none + 1.0)[..., None],
+                        inclination_per_turn2=none)
     toward = jnp.asarray(to_lights, jnp.float32)
     sent = [np.asarray(a) for a in angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(hits.direction, jnp.float32)[:, None])]
     theta_i, theta_r, phi = (a.T for a in sent)  # (L, S)
@@ -241,9 +241,8 @@ def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera:
                       hairs_behind=jnp.asarray(slots(behind, 0.0, True)),
                       lit_across=jnp.asarray(slots(lit, 0.0, True))[..., None],
                       inclination_per_turn2=jnp.asarray(slots(turn, 0.0, True)))
-    solid_angle = slots(hits.solid_angle, 0.0)
-    as_numpy = lambda g: jax.tree.map(np.asarray, broadcast_geometry(g))  # noqa: E731  (every leaf on the fragment axis)
-    return GatheredGeometry(fragment, as_numpy(receiver), as_numpy(sender), solid_angle)
+    as_numpy = lambda g: jax.tree.map(np.asarray, g)  # noqa: E731
+    return GatheredGeometry(fragment, as_numpy(receiver), as_numpy(sender), slots(hits.solid_angle, 0.0))
 
 
 def gathers(shader, params, geom) -> bool:

@@ -100,7 +100,7 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     try:
         start = time.perf_counter()
         frags = cache.load_fragments(key) if cache else None
-        grids, flat_curves = {}, None  # the groom's flat curves for the lights' rays (shadow_rays.py), being built
+        grids, flat_curves, fibres = {}, None, None  # the groom's flat curves for the lights' rays (shadow_rays.py), being built
         if missing:
             g = loaded.groom()
             flat_curves = beside.submit(FibreScene, g)
@@ -150,17 +150,19 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     timings["angles_s"] = time.perf_counter() - start
     if settings.gather_directions:
         start = time.perf_counter()
-        hits, rows = gather_samples(scene, loaded, frags, to_camera, geometry.theta_r[:, 0], lights, cache, key, light_keys)
+        hits, rows = gather_samples(scene, loaded, frags, to_camera, geometry.theta_r[:, 0], lights, cache, key, light_keys, fibres)
         geometry = gathered_geometry(geometry, frags.tangent, to_camera, to_lights, hits, rows, settings.gather_directions)
         timings["gather_s"] = time.perf_counter() - start
     return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
 
 
 def gather_samples(scene: Scene, loaded: "GroomSource", frags: Fragments, to_camera: np.ndarray, theta_r: np.ndarray, lights,
-                   cache: Cache | None, key: str, light_keys: list[str]) -> tuple[GatherHits, np.ndarray]:
+                   cache: Cache | None, key: str, light_keys: list[str], fibres: FibreScene | None = None
+                   ) -> tuple[GatherHits, np.ndarray]:
     """The fibres the fragments' gather rays meet (gather.gather_hits; cached per scene and number
     of directions) and what each light does at them, (L, GATHER_ROWS, S) (gather.neighbour_rows;
-    cached per light), computed where the cache does not have them."""
+    cached per light), computed where the cache does not have them; ``fibres``: the groom's flat
+    curves where the lights' shadow rays already built them."""
     settings = scene.render
     hits_key = _digest(key, settings.gather_directions, Path(gather_module.__file__).read_bytes())
     row_keys = [_digest(k, hits_key) for k in light_keys]
@@ -176,7 +178,7 @@ def gather_samples(scene: Scene, loaded: "GroomSource", frags: Fragments, to_cam
     if not missing:
         return hits, np.stack(rows)
     g = loaded.groom()
-    fibres = FibreScene(g)
+    fibres = fibres if fibres is not None else FibreScene(g)
     if hits is None:
         origin = seen_surface(frags.position, frags.tangent, frags.diameter, to_camera)
         with progress(f"gather rays of {len(frags.weight)} fragments in {settings.gather_directions} directions", is_big(g)):

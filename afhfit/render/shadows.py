@@ -39,12 +39,14 @@ OWN_EXTENT = 4.0  # the own fibre is straight for this many cell sizes of length
 
 
 def light_frame(direction: np.ndarray) -> np.ndarray:
-    """Rows (U, V, w): an orthonormal frame whose third axis is the light's travel direction."""
-    w = np.asarray(direction, np.float64) / np.linalg.norm(direction)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    """Rows (U, V, w): an orthonormal frame whose third axis is the light's travel direction
+    (or any direction: (..., 3) gives (..., 3, 3), a frame per row)."""
+    w = np.asarray(direction, np.float64)
+    w = w / np.linalg.norm(w, axis=-1, keepdims=True)
+    helper = np.where(np.abs(w[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
     u = np.cross(helper, w)
-    u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(w, u), w])
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    return np.stack([u, np.cross(w, u), w], axis=-2)
 
 
 @dataclass(frozen=True)

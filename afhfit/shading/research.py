@@ -39,6 +39,7 @@ the combination is the plain model's (no adjusts, no normalisation: the energies
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import ClassVar
 
@@ -48,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dual_scattering as ds
-from .base import WIDTH_PARTS, ShadingGeometry, broadcast_geometry
+from .base import ShadingGeometry, broadcast_geometry
 from .lobes import deon_longitudinal as longitudinal  # M_p: d'Eon et al. 2011's lobe
 from .lobes import fold_inclination
 from .controls import Control, fields_from_values, reject_unknown, values_from_fields
@@ -75,7 +76,12 @@ def node_shares_of_parts(weights: np.ndarray, parts: int) -> np.ndarray:
 # 0.72, 1.20, 0.94 times their width: a fibre lit on some parts was shaded as if they were up to
 # 28% wider or narrower. (Gauss-Legendre per part instead needs 12 nodes a part, 96 in all, to
 # match Mitsuba as these 32 do: 4 a part gave 0.71-1.20x at rung 0, 8 a part 0.985-1.008x.)
-_PART_OF_NODE = node_shares_of_parts(_H_WEIGHTS, WIDTH_PARTS)
+@functools.cache
+def part_of_node(parts: int) -> np.ndarray:
+    """(parts, H): node_shares_of_parts of the quadrature's nodes, once per number of parts."""
+    return node_shares_of_parts(_H_WEIGHTS, parts)
+
+
 SQRT_PI_OVER_8 = math.sqrt(math.pi / 8.0)
 RATIO_FLOOR = 1e-18  # of 1 - T f in attenuations (its square stays a normal float32)
 COS_THETA_I_FLOOR = 1e-6  # S = (S cos theta_i) / cos theta_i: finite at exact grazing (float32 cos(pi/2) < 0)
@@ -331,10 +337,10 @@ def visibility_across(geom: ShadingGeometry):
     """V(h_j) at the quadrature's nodes (..., H): the share of the light reaching the parts of the
     fibre's width each node's cell lies in (``geom.lit_across``, by :func:`node_shares_of_parts`;
     the renderer casts a shadow ray from each part, from where the camera ray meets the fibre, as
-    Mitsuba's path tracer does). One part (lit_across (..., 1)) lights the whole width alike."""
-    if geom.lit_across.shape[-1] == 1:
-        return jnp.broadcast_to(geom.lit_across, geom.lit_across.shape[:-1] + (H_NODES,))
-    return jnp.einsum("...q,qh->...h", geom.lit_across, jnp.asarray(_PART_OF_NODE, geom.lit_across.dtype))
+    Mitsuba's path tracer does). Any number of parts: one (render/gather.py's neighbours) lights
+    the whole width alike."""
+    parts = geom.lit_across.shape[-1]
+    return jnp.einsum("...q,qh->...h", geom.lit_across, jnp.asarray(part_of_node(parts), geom.lit_across.dtype))
 
 
 def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=frozenset(LOBES), lit_across=False):
