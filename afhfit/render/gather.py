@@ -229,14 +229,16 @@ def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera:
                                                           jnp.asarray(to_camera[f])))
     own_random = np.broadcast_to(np.asarray(fragment.strand_random, np.float32)[..., None], (count, 1, directions))  # its glints
     none = np.zeros((count, 1, directions), np.float32)  # what the fragment's single scattering does not use
-    receiver = geometry(*(jnp.asarray(slots(a, 0.0)) for a in (theta_i, theta_r, phi)), hair_count=none,
+    camera = np.asarray(fragment.theta_r, np.float32)[..., None]  # (F, 1, 1): the fragment's own, for every direction
+    receiver = geometry(jnp.asarray(slots(theta_i, 0.0)), jnp.asarray(camera), jnp.asarray(slots(phi, 0.0)), hair_count=none,
                         strand_random=jnp.asarray(own_random), hairs_behind=none, lit_across=(none + 1.0)[..., None],
                         inclination_per_turn2=none)
     toward = jnp.asarray(to_lights, jnp.float32)
     sent = [np.asarray(a) for a in angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(hits.direction, jnp.float32)[:, None])]
     theta_i, theta_r, phi = (a.T for a in sent)  # (L, S)
     in_front, behind, lit, turn = (rows[:, j] for j in range(GATHER_ROWS))
-    sender = geometry(*(jnp.asarray(slots(a, 0.0, True)) for a in (theta_i, theta_r, phi, in_front)),
+    sender = geometry(jnp.asarray(slots(theta_i, 0.0, True)), jnp.asarray(slots(theta_r[0], 0.0)),  # toward the fragment: every light's
+                      *(jnp.asarray(slots(a, 0.0, True)) for a in (phi, in_front)),
                       strand_random=jnp.asarray(slots(strand_random(hits.strand), 0.5)),
                       hairs_behind=jnp.asarray(slots(behind, 0.0, True)),
                       lit_across=jnp.asarray(slots(lit, 0.0, True))[..., None],

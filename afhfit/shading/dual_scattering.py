@@ -446,7 +446,6 @@ class DualScatteringShader(AbstractShader):
     ``multiple`` (the lobes feeding it) is not empty."""
 
     def radiance(self, params, geom: ShadingGeometry, table=None):
-        geom = broadcast_geometry(geom)
         single = self.direct_single(params, geom)
         return single + self.multiple_scattering(params, geom, table) if self.multiple else single
 

@@ -349,8 +349,8 @@ def scattering_components(params: ResearchParams, geom: ShadingGeometry, lobes=f
     first). h, A_p and the tilt are the camera's (theta_r), as in Mitsuba's eval. ``lit_across``:
     each offset h weighed by the share of the light reaching it (:func:`visibility_across`), the
     single scattering lit directly."""
+    crossing = fibre_crossing(params, geom.theta_r)  # before broadcasting: the lights of a camera ray share it
     geom = broadcast_geometry(geom)
-    crossing = fibre_crossing(params, geom.theta_r)
     variance = longitudinal_variance(params.longitudinal_roughness)
     m = lobe_longitudinals(geom.theta_i, geom.theta_r, params.cuticle_tilt, variance)  # (..., P)
     m = m / jnp.maximum(geom.cos_theta_i, COS_THETA_I_FLOOR)[..., None]  # S, not S cos(theta_i)
@@ -471,7 +471,6 @@ class ResearchShader(ds.DualScatteringShader):
         1.35x Mitsuba's; base.WIDTH_PARTS)."""
         if not self.single:
             return {}
-        geom = broadcast_geometry(geom)
         terms = scattering_components(params, geom, self.single, lit_across=True)
         return {name: jnp.moveaxis(f, -1, 0) * geom.cos_theta_i for name, f in terms.items()}
 
