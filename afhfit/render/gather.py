@@ -38,9 +38,9 @@ had put blond top at 0.842: the noise above.) Its cost is why it is off by defau
 fragment and a shadow ray per hit and light in the precompute (sparse wig 3.4 s at K = 16; the
 100k wig 52-55 s more for eight lights, 4.2M hits), and per evaluation two shader evaluations a
 hit (the fragment's single scattering, the neighbour's radiance): eight lights of the sparse wig
-render in 2.9 s against 0.3 s (brown), of the 100k wig in 36 s against 2 s (blond; both
-2026-12-24, after the fibre crossing was shared by the lights: 8.4 s and 103 s before), and a
-fit costs as many times more. Of the sparse wig's 2.9 s, the neighbours' single scattering is
+render in 2.9 s against 0.4 s (brown), of the 100k wig in 36 s against 2 s (blond; both
+2026-12-24, since the fibre crossing is shared by the lights; before, 8.4 s against 0.9 s and
+103 s against 7 s), and a fit costs as many times more. Of the sparse wig's 2.9 s, the neighbours' single scattering is
 1.8 s, though 48% of the directions meet no fibre and 60% of the fibres met are in shadow: a
 layout that shades only the lit hits is the next saving."""
 
