@@ -274,6 +274,22 @@ def test_symmetric_in_phi():
                                single(shader, p, geometry(ti, tr, -ph)), rtol=1e-5, atol=1e-9)
 
 
+def test_a_camera_ray_shared_by_its_lights_shades_as_one_per_light():
+    """theta_r at size 1 on the light axis (the renderer's layout: the crossing computed once a
+    camera ray) gives the radiance, lobe by lobe and with Dual Scattering, of theta_r repeated
+    for every light."""
+    rng = np.random.default_rng(3)
+    ti, ph = rng.uniform(-1.4, 1.4, (6, 5)), rng.uniform(-3.1, 3.1, (6, 5))
+    tr = rng.uniform(-1.4, 1.4, (6, 1))
+    lit = rng.uniform(0.0, 1.0, (6, 5, WIDTH_PARTS))
+    shader, p = research.ResearchShader(), params(cuticle_tilt=3.0)
+    shared = geometry(ti, tr, ph, hair_count=1.5, lit_across=lit)
+    repeated = geometry(ti, np.repeat(tr, 5, axis=1), ph, hair_count=1.5, lit_across=lit)
+    np.testing.assert_allclose(radiance(shader, p, shared), radiance(shader, p, repeated), rtol=1e-6, atol=1e-9)
+    for name in research.LOBES:
+        np.testing.assert_allclose(direct(shader, p, shared)[name], direct(shader, p, repeated)[name], rtol=1e-6, atol=1e-9)
+
+
 # ---------------------------------------------------------------- lit across the fibre's width
 
 

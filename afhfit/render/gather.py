@@ -40,9 +40,9 @@ fragment and a shadow ray per hit and light in the precompute (sparse wig 3.4 s 
 hit (the fragment's single scattering, the neighbour's radiance): eight lights of the sparse wig
 render in 2.9 s against 0.4 s (brown), of the 100k wig in 36 s against 2 s (blond; both
 2026-12-24, since the fibre crossing is shared by the lights; before, 8.4 s against 0.9 s and
-103 s against 7 s), and a fit costs as many times more. Of the sparse wig's 2.9 s, the neighbours' single scattering is
-1.8 s, though 48% of the directions meet no fibre and 60% of the fibres met are in shadow: a
-layout that shades only the lit hits is the next saving."""
+103 s against 7 s), and a fit costs as many times more. Of the sparse wig's 2.9 s, the
+neighbours' single scattering is 1.8 s, though 48% of the directions meet no fibre and 60% of
+the fibres met are in shadow: a layout that shades only the lit hits is the next saving."""
 
 from __future__ import annotations
 
@@ -240,7 +240,7 @@ def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera:
     sent = [np.asarray(a) for a in angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(hits.direction, jnp.float32)[:, None])]
     theta_i, theta_r, phi = (a.T for a in sent)  # (L, S)
     in_front, behind, lit, turn = (rows[:, j] for j in range(GATHER_ROWS))
-    sender = geometry(jnp.asarray(slots(theta_i, 0.0, True)), jnp.asarray(slots(theta_r[0], 0.0)),  # toward the fragment: every light's
+    sender = geometry(jnp.asarray(slots(theta_i, 0.0, True)), jnp.asarray(slots(theta_r[0], 0.0)),  # toward the fragment: one for all lights
                       *(jnp.asarray(slots(a, 0.0, True)) for a in (phi, in_front)),
                       strand_random=jnp.asarray(slots(strand_random(hits.strand), 0.5)),
                       hairs_behind=jnp.asarray(slots(behind, 0.0, True)),
