@@ -39,8 +39,8 @@ fragment and a shadow ray per hit and light in the precompute (sparse wig 3.4 s 
 100k wig 52-55 s more for eight lights, 4.2M hits), and per evaluation two shader evaluations a
 hit (the fragment's single scattering, the neighbour's radiance): eight lights of the sparse wig
 render in 2.9 s against 0.4 s (brown), of the 100k wig in 36 s against 2 s (blond; both
-2026-12-24, since the fibre crossing is shared by the lights; before, 8.4 s against 0.9 s and
-103 s against 7 s), and a fit costs as many times more. Of the sparse wig's 2.9 s, the
+2026-12-24, since the fibre crossing is shared by the lights; before, the sparse wig 8.4 s
+against 0.9 s, the 100k wig's passes 103-105 s), and a fit costs as many times more. Of the sparse wig's 2.9 s, the
 neighbours' single scattering is 1.8 s, though 48% of the directions meet no fibre and 60% of
 the fibres met are in shadow: a layout that shades only the lit hits is the next saving."""
 
