@@ -52,7 +52,6 @@ from afhfit.groom import load_groom
 from afhfit.io.images import read_reference
 from afhfit.io.presets import Preset
 from afhfit.render import pass_images, prepare_scene, without_stats
-from afhfit.render.gather import slots_per_fragment
 from afhfit.scene import scene_from_dict
 from afhfit.shading import shader_for
 from afhfit.reference.fibre import research_controls
@@ -291,7 +290,7 @@ def ladder_on_groom(bsdf: dict, scene, groom, prepared, spp: int, gathered=None)
                                                                                         full[..., :3], mask)
     result = {"lights": rows, "render_s": seconds, "mitsuba_s": mitsuba_s, "preset": preset_values(preset)}
     if gathered is not None:
-        result.update(gather_directions=slots_per_fragment(gathered.geometry), gathered_render_s=gathered_s)
+        result.update(gather_directions=int(gathered.stats["gather_directions"]), gathered_render_s=gathered_s)
     return result, images
 
 

@@ -41,6 +41,7 @@ def synthetic_prepared(size: int = 24, lights: int = 3, seed: int = 0, per_pixel
         pixel=jnp.asarray(pixel),
         weight=jnp.asarray(weight, jnp.float32),
         geometry=geom,
+        gathered=None,
         irradiance=jnp.full((lights, 3), 3.0, jnp.float32),
         alpha=jnp.asarray(alpha.reshape(size, size)),
         light_names=tuple(f"light{k}" for k in range(lights)),

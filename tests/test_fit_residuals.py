@@ -123,7 +123,7 @@ def test_the_chunked_image_jacobian_is_the_whole_renders():
         y = jnp.asarray(par.coordinates(start))
         whole = jax.jacfwd(lambda y: rendering.render_linear(shader, par.params(y), prepared))(y)
         chunks = fragment_chunks(prepared, chunk=32)
-        assert chunks.offset.shape[0] >= 8
+        assert len(chunks) == 1 and chunks[0].offset.shape[0] >= 8
         chunked = jax.jit(lambda y: image_jacobian(shader, par, y, chunks))(y)
         expected = np.asarray(whole).reshape(chunked.shape)
         scale = np.abs(expected).max(axis=(0, 1, 2))  # per coordinate

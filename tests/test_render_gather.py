@@ -2,6 +2,10 @@
 
 import dataclasses
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +20,7 @@ from afhfit.io.presets import default_preset
 from afhfit.reference import BLOND_HAIR
 from afhfit.reference.fibre import research_controls
 from afhfit.render import lights_of, prepare_scene, render_linear, render_passes_linear
-from afhfit.render.gather import GatheredGeometry, gather_directions
+from afhfit.render.gather import GatherRows, gather_directions
 from afhfit.scene import scene_from_dict
 from afhfit.shading import shader_for
 from afhfit.shading.research import params_from_values
@@ -84,7 +88,7 @@ def two_fibres():
 
 def test_gathered_fragments_shade_their_own_direct_light_as_before(two_fibres):
     shader, params = blond_research()
-    assert isinstance(two_fibres[24].geometry, GatheredGeometry)
+    assert isinstance(two_fibres[24].gathered, GatherRows) and two_fibres[0].gathered is None
     without, gathered = (render_passes_linear(shader, params, two_fibres[g]) for g in (0, 24))
     np.testing.assert_allclose(gathered["direct"], without["direct"], rtol=1e-5, atol=1e-7)
     assert float(jnp.sum(gathered["multiple"])) > 0
@@ -107,13 +111,41 @@ def test_a_shader_without_multiple_scattering_renders_as_without_the_gather(two_
     np.testing.assert_array_equal(np.asarray(gathered), np.asarray(without))
 
 
+SHARDED_RUN = """
+import sys, numpy as np, jax, importlib.util
+spec = importlib.util.spec_from_file_location("gather_test", sys.argv[1])
+test = importlib.util.module_from_spec(spec); spec.loader.exec_module(test)
+from afhfit.render import prepare_scene, render_passes_linear
+assert len(jax.local_devices()) == 2
+prepared = prepare_scene(*test.two_fibre_scene(24))
+assert len(prepared.gathered.weight.sharding.device_set) == 2 and prepared.gathered.weight.shape[0] % 2 == 0
+shader, params = test.blond_research()
+passes = jax.jit(render_passes_linear, static_argnums=0)(shader, params, prepared)
+np.save(sys.argv[2], np.stack([np.asarray(passes["direct"]), np.asarray(passes["multiple"])]))
+"""
+
+
+def test_two_devices_gather_the_same_light(tmp_path, two_fibres):
+    """The gathered fibres are sharded over the devices as the fragments are: the same passes."""
+    output = tmp_path / "sharded.npy"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    subprocess.run([sys.executable, "-c", SHARDED_RUN, str(Path(__file__)), str(output)], env=env, check=True,
+                   capture_output=True, timeout=300)
+    shader, params = blond_research()
+    single = render_passes_linear(shader, params, two_fibres[24])
+    sharded = np.load(output)
+    for k, name in enumerate(("direct", "multiple")):
+        expected = np.asarray(single[name])
+        assert np.abs(sharded[k] - expected).max() <= 1e-6 * np.abs(expected).max(), name
+
+
 def test_one_fibre_alone_gathers_nothing():
     """No fibre around: every gather ray leaves the groom, so no multiple scattering at all
     (Dual Scattering, too, has none to give: no fibre in front or behind)."""
     scene, groom = two_fibre_scene(16)
     alone = Groom(groom.points[:13], groom.diameters[:13], groom.offsets[:2])
     prepared = prepare_scene(scene, alone)
-    assert float(np.max(np.asarray(prepared.geometry.solid_angle))) == 0.0
+    assert prepared.stats["gathered_fibres"] == 0
     shader, params = blond_research()
     assert float(jnp.max(jnp.abs(render_passes_linear(shader, params, prepared)["multiple"]))) == 0.0
 
@@ -133,8 +165,8 @@ def test_a_nearer_neighbour_sends_more_light():
                                         ("afc", {"tt_azimuthal_width", "forward_intensity", "back_width", "r_shift"})])
 def test_gathered_render_finite_with_gradients_in_float32(two_fibres, kind, free):
     """Values and gradients finite in float32, and the fit's chunked Jacobian (fit/jacobian.py:
-    K times fewer fragments a chunk, several chunks here) equal to forward-mode autodiff of the
-    whole render."""
+    the fragments and the gathered fibres in chunks of their own, several of each here) equal to
+    forward-mode autodiff of the whole render."""
     start = default_preset(kind).params
     shader = shader_for(kind, start)
     par = parametrisation(start, frozenset(free), shader)
@@ -144,8 +176,8 @@ def test_gathered_render_finite_with_gradients_in_float32(two_fibres, kind, free
     assert images.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(images)))
     whole = jax.jacfwd(lambda y: render_linear(shader, par.params(y), prepared))(y)
     assert bool(jnp.all(jnp.isfinite(whole)))
-    chunks = fragment_chunks(prepared, chunk=24 * 8)  # 8 fragments a chunk
-    assert chunks.offset.shape[0] >= 4
+    chunks = fragment_chunks(prepared, chunk=8)
+    assert len(chunks) == 2 and all(kind.offset.shape[0] >= 4 for kind in chunks)
     chunked = jax.jit(lambda y: image_jacobian(shader, par, y, chunks))(y)
     expected = np.asarray(whole).reshape(chunked.shape)
     scale = np.abs(expected).max(axis=(0, 1, 2))
@@ -163,10 +195,10 @@ def test_gathered_precompute_from_the_cache_is_the_same(tmp_path, monkeypatch):
     assert len(entries) == 1 + len(scene.lights)  # the hits, and each light's rows at them
     entries[0].write_bytes(entries[0].read_bytes()[:100])  # cut short
     again = prepare_scene(scene, groom)
-    for a, b in zip(jax.tree.leaves(fresh.geometry), jax.tree.leaves(again.geometry)):
+    for a, b in zip(jax.tree.leaves((fresh.geometry, fresh.gathered)), jax.tree.leaves((again.geometry, again.gathered))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     cached = prepare_scene(scene, groom)
-    for a, b in zip(jax.tree.leaves(fresh.geometry), jax.tree.leaves(cached.geometry)):
+    for a, b in zip(jax.tree.leaves((fresh.geometry, fresh.gathered)), jax.tree.leaves((cached.geometry, cached.gathered))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 

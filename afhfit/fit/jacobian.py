@@ -11,7 +11,9 @@ jax.jacfwd (n tangents, vectorised), and added into the image Jacobian at the wi
 inside one lax.scan. Peak memory is one chunk's tangents plus the (L, H*W, 3, n) result.
 
 The chunks' windows all have the same (static) width: the widest pixel span of any chunk.
-Padding fragments have weight 0. The shader's table (Dual Scattering's, which depends on y alone)
+Padding fragments have weight 0. Where the scene gathers its multiple scattering
+(render/gather.py), the fibres its fragments' gather rays meet are rows of their own, in pixel
+order too: they are cut into chunks of their own, and each set of chunks is summed in its own scan. The shader's table (Dual Scattering's, which depends on y alone)
 and its Jacobian are computed once, not per chunk: each chunk sees the table's first-order
 expansion about y, table(y) + d table/dy (y' - y), whose value and Jacobian at y' = y are exact.
 """
@@ -26,32 +28,51 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import render as rendering
-from ..render.gather import slots_per_fragment
 
 CHUNK = 16384  # fragments per chunk: n x CHUNK x L x 3 floats of tangents at a time
 
 
 class FragmentChunks(eqx.Module):
-    """A prepared scene's fragments as (C, CHUNK) chunks, each with the first pixel of its window.
+    """A prepared scene's fragments, or the fibres they gather from, as (C, CHUNK) chunks, each
+    with the first pixel of its window.
 
     ``template`` is the prepared scene of one chunk (its window as a 1 x window image, no
-    background); the scan puts each chunk's arrays into it.
+    background, and none of the other kind of rows); the scan puts each chunk's arrays into it.
     """
 
     offset: jnp.ndarray  # (C,) int32, first pixel of each chunk's window
     pixel: jnp.ndarray  # (C, CHUNK) int32, pixel within the window
     weight: jnp.ndarray  # (C, CHUNK)
-    geometry: object  # ShadingGeometry, leaves (C, CHUNK, ...)
+    geometry: object  # ShadingGeometry (or gather.GatherRows), leaves (C, CHUNK, ...)
     template: object  # PreparedScene of one chunk
     pixels: int = eqx.field(static=True)  # H * W of the whole image
+    gathered: bool = eqx.field(static=True)  # whether the rows are gathered fibres
+
+    def scene(self, pixel, weight, geometry):
+        """The template holding one chunk's arrays."""
+        if self.gathered:
+            rows = dataclasses.replace(geometry, pixel=pixel, weight=weight)
+            return dataclasses.replace(self.template, gathered=rows)
+        return dataclasses.replace(self.template, pixel=pixel, weight=weight, geometry=geometry)
 
 
-def fragment_chunks(prepared, chunk: int = CHUNK) -> FragmentChunks:
-    """Cut ``prepared``'s fragments (sorted by pixel here) into chunks; computed once per scene.
-    A fragment that gathers over K directions (render/gather.py) shades K + 1 points: the chunks
-    hold K times fewer of them."""
-    chunk = max(1, chunk // slots_per_fragment(prepared.geometry))
-    pixel = np.asarray(prepared.pixel)
+def fragment_chunks(prepared, chunk: int = CHUNK) -> tuple[FragmentChunks, ...]:
+    """Cut ``prepared``'s fragments, and the fibres they gather from where they do, into chunks;
+    computed once per scene."""
+    none = lambda rows: jax.tree_util.tree_map(lambda a: a[:0], rows)  # noqa: E731
+    fragments = rows_in_chunks(prepared.pixel, prepared.weight, prepared.geometry, prepared, chunk, gathered=False,
+                               other=None if prepared.gathered is None else none(prepared.gathered))
+    if prepared.gathered is None:
+        return (fragments,)
+    rows = prepared.gathered
+    return fragments, rows_in_chunks(rows.pixel, rows.weight, rows, prepared, chunk, gathered=True, other=none(prepared.geometry))
+
+
+def rows_in_chunks(pixel, weight, geometry, prepared, chunk: int, gathered: bool, other) -> FragmentChunks:
+    """One kind of ``prepared``'s rows (sorted by pixel here) in chunks: the fragments
+    (``gathered`` False; ``other`` the gathered fibres' rows the template holds, none of them,
+    or None) or the gathered fibres (``other``: the template's fragments' geometry, empty)."""
+    pixel = np.asarray(pixel)
     order = np.argsort(pixel, kind="stable")
     count = pixel.size
     size = min(chunk, max(count, 1))
@@ -71,42 +92,45 @@ def fragment_chunks(prepared, chunk: int = CHUNK) -> FragmentChunks:
     window = int(np.max(last - first)) + 1
     offset = np.minimum(first, pixels - window).astype(np.int32)
     local = (sorted_pixel - offset[:, None]).astype(np.int32)
-    weight = per_chunk(prepared.weight, 0.0)
-    geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(per_chunk(a)), prepared.geometry)
-    template = dataclasses.replace(
-        prepared,
-        pixel=jnp.asarray(local[0]),
-        weight=jnp.asarray(weight[0]),
-        geometry=jax.tree_util.tree_map(lambda a: a[0], geometry),
-        alpha=jnp.zeros((1, window), jnp.float32),
-        width=window,
-        height=1,
-        background=(0.0, 0.0, 0.0),
-    )
-    return FragmentChunks(jnp.asarray(offset), jnp.asarray(local), jnp.asarray(weight), geometry, template, pixels)
+    weight = per_chunk(weight, 0.0)
+    geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(per_chunk(a)), geometry)
+    first_chunk = jax.tree_util.tree_map(lambda a: a[0], geometry)
+    if gathered:
+        rows = dataclasses.replace(first_chunk, pixel=jnp.asarray(local[0]), weight=jnp.asarray(weight[0]))
+        own = dict(pixel=jnp.zeros(0, jnp.int32), weight=jnp.zeros(0, jnp.float32), geometry=other, gathered=rows)
+    else:
+        own = dict(pixel=jnp.asarray(local[0]), weight=jnp.asarray(weight[0]), geometry=first_chunk, gathered=other)
+    template = dataclasses.replace(prepared, **own, alpha=jnp.zeros((1, window), jnp.float32), width=window, height=1,
+                                   background=(0.0, 0.0, 0.0))
+    return FragmentChunks(jnp.asarray(offset), jnp.asarray(local), jnp.asarray(weight), geometry, template, pixels, gathered)
 
 
-def image_jacobian(shader, parametrisation, y, chunks: FragmentChunks) -> jnp.ndarray:
-    """d images / dy as (L, H*W, 3, n): the chunked sum described in the module docstring."""
+def image_jacobian(shader, parametrisation, y, chunks: tuple[FragmentChunks, ...]) -> jnp.ndarray:
+    """d images / dy as (L, H*W, 3, n): the chunked sum described in the module docstring, over
+    each kind of rows' chunks (fragment_chunks)."""
     n = y.shape[0]
-    lights = chunks.template.irradiance.shape[0]
-    window = chunks.template.width
+    lights = chunks[0].template.irradiance.shape[0]
 
     table_of = lambda y: shader.multiple_scattering_table(parametrisation.params(y))  # noqa: E731
     table, table_slope = table_of(y), jax.jacfwd(table_of)(y)
 
-    def chunk_images(y_chunk, pixel, weight, geometry):
-        scene = dataclasses.replace(chunks.template, pixel=pixel, weight=weight, geometry=geometry)
-        expanded = jax.tree.map(lambda value, slope: value + slope @ (y_chunk - y), table, table_slope)
-        return rendering.render_linear(shader, parametrisation.params(y_chunk), scene, expanded)[:, 0]  # (L, window, 3)
+    def summed(total, kind: FragmentChunks):
+        window = kind.template.width
 
-    def add_chunk(total, xs):
-        offset, pixel, weight, geometry = xs
-        local = jax.jacfwd(chunk_images)(y, pixel, weight, geometry)  # (L, window, 3, n)
-        start = (0, offset, 0, 0)
-        window_total = jax.lax.dynamic_slice(total, start, (lights, window, 3, n))
-        return jax.lax.dynamic_update_slice(total, window_total + local, start), None
+        def chunk_images(y_chunk, pixel, weight, geometry):
+            expanded = jax.tree.map(lambda value, slope: value + slope @ (y_chunk - y), table, table_slope)
+            return rendering.render_linear(shader, parametrisation.params(y_chunk), kind.scene(pixel, weight, geometry), expanded)[:, 0]
 
-    zeros = jnp.zeros((lights, chunks.pixels, 3, n), jnp.float32)
-    total, _ = jax.lax.scan(add_chunk, zeros, (chunks.offset, chunks.pixel, chunks.weight, chunks.geometry))
+        def add_chunk(total, xs):
+            offset, pixel, weight, geometry = xs
+            local = jax.jacfwd(chunk_images)(y, pixel, weight, geometry)  # (L, window, 3, n)
+            start = (0, offset, 0, 0)
+            window_total = jax.lax.dynamic_slice(total, start, (lights, window, 3, n))
+            return jax.lax.dynamic_update_slice(total, window_total + local, start), None
+
+        return jax.lax.scan(add_chunk, total, (kind.offset, kind.pixel, kind.weight, kind.geometry))[0]
+
+    total = jnp.zeros((lights, chunks[0].pixels, 3, n), jnp.float32)
+    for kind in chunks:
+        total = summed(total, kind)
     return total

@@ -154,7 +154,7 @@ class Residuals(eqx.Module):
     """The data of the residuals: what the solver's ``args`` hold (arrays only, nothing traced twice)."""
 
     prepared: object  # afhfit.render.PreparedScene of the train lights
-    chunks: FragmentChunks  # the same fragments in chunks, for the Jacobian (jacobian.py)
+    chunks: tuple[FragmentChunks, ...]  # the same fragments (and gathered fibres) in chunks, for the Jacobian (jacobian.py)
     levels: tuple[Level, ...]
     space: Space
 
@@ -213,21 +213,31 @@ class BlockColumn:
         return self.images(planes[..., None])[..., 0]
 
     def scene(self, prepared):
-        """``prepared`` on the column: only the fragments in the blocks, their pixels renumbered
-        (and sorted again, as the renderer expects)."""
+        """``prepared`` on the column: only the fragments in the blocks (and the fibres they
+        gather from), their pixels renumbered (and sorted again, as the renderer expects)."""
         (down, across), b = self.grid, self.block
         slot = np.full(down * across, -1)
         slot[self.blocks] = np.arange(self.blocks.size)
-        row, col = np.divmod(np.asarray(prepared.pixel), prepared.width)
-        inside = (row < down * b) & (col < across * b)  # rows and columns beyond the last whole block: none
-        stacked = np.where(inside, slot[np.where(inside, (row // b) * across + col // b, 0)], -1)
-        pixel = (stacked * b + row % b) * b + col % b
-        keep = np.flatnonzero(stacked >= 0)
-        keep = keep[np.argsort(pixel[keep], kind="stable")]
-        weight, geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[keep]), (prepared.weight, prepared.geometry))
+
+        def on_column(pixel):
+            """(the kept rows, in their new pixel order; their new pixels)."""
+            row, col = np.divmod(np.asarray(pixel), prepared.width)
+            inside = (row < down * b) & (col < across * b)  # rows and columns beyond the last whole block: none
+            stacked = np.where(inside, slot[np.where(inside, (row // b) * across + col // b, 0)], -1)
+            pixel = (stacked * b + row % b) * b + col % b
+            keep = np.flatnonzero(stacked >= 0)
+            keep = keep[np.argsort(pixel[keep], kind="stable")]
+            return keep, jnp.asarray(pixel[keep].astype(np.int32))
+
+        kept = lambda tree, keep: jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[keep]), tree)  # noqa: E731
+        keep, pixel = on_column(prepared.pixel)
+        gathered = prepared.gathered
+        if gathered is not None:
+            rows, rows_pixel = on_column(gathered.pixel)
+            gathered = dataclasses.replace(kept(gathered, rows), pixel=rows_pixel)
         alpha = self.planes(np.asarray(prepared.alpha))
-        return dataclasses.replace(prepared, pixel=jnp.asarray(pixel[keep].astype(np.int32)), weight=weight, geometry=geometry,
-                                   alpha=jnp.asarray(alpha), width=b, height=self.blocks.size * b)
+        return dataclasses.replace(prepared, pixel=pixel, weight=kept(prepared.weight, keep), geometry=kept(prepared.geometry, keep),
+                                   gathered=gathered, alpha=jnp.asarray(alpha), width=b, height=self.blocks.size * b)
 
 
 def pyramid_level(references: np.ndarray, mask: np.ndarray, factor: int, space: Space,

@@ -37,12 +37,16 @@ low_right 0.071 -> 0.038), right and top_back 1.114 and 1.102 (1.093, 1.049); br
 had put blond top at 0.842: the noise above.) Its cost is why it is off by default: K rays a
 fragment and a shadow ray per hit and light in the precompute (sparse wig 3.4 s at K = 16; the
 100k wig 52-55 s more for eight lights, 4.2M hits), and per evaluation two shader evaluations a
-hit (the fragment's single scattering, the neighbour's radiance): eight lights of the sparse wig
-render in 2.9 s against 0.4 s (brown), of the 100k wig in 36 s against 2 s (blond; both
-2026-12-24, since the fibre crossing is shared by the lights; before, the sparse wig 8.4 s
-against 0.9 s, the 100k wig's passes 103-105 s), and a fit costs as many times more. Of the sparse wig's 2.9 s, the
-neighbours' single scattering is 1.8 s, though 48% of the directions meet no fibre and 60% of
-the fibres met are in shadow: a layout that shades only the lit hits is the next saving."""
+fibre met (the fragment's single scattering toward it, the neighbour's radiance). A direction
+that meets no fibre costs nothing: the fibres met are rows of their own (:class:`GatherRows`),
+shaded and summed into their fragments' pixels apart from the fragments. On the sparse wig 48%
+of the directions meet none; on the 100k wig 18%. Eight lights of the sparse wig (research
+shader, blond, K = 16) render in 1.22-1.27 s against 1.74-2.18 s when every direction was a
+slot of its fragment, one jvp in 3.0 s against 4.8 s; the 100k wig in 29-40 s against 43-51 s
+(2026-12-24, alternating with the code before, same images to the digits printed); without the
+gather the 100k wig renders in 2 s and the sparse wig in 0.4 s (brown), and a fit costs as many
+times more. 60% of the sparse wig's fibres met are in shadow, and their single scattering is
+still computed (it is per light: a row per lit (fibre, light) pair is the next saving)."""
 
 from __future__ import annotations
 
@@ -194,79 +198,61 @@ def neighbour_rows(fibres: FibreScene, grid: ShadowGrid, hits: GatherHits, light
     return np.stack([in_front, behind, (blockers < 0).astype(np.float32), turn]).astype(np.float32)
 
 
-class GatheredGeometry(eqx.Module):
-    """A fragment's geometry and that of its K gather directions (module docstring).
+class GatherRows(eqx.Module):
+    """The S fibres the fragments' gather rays meet, a row each in the fragments' pixel order:
+    what :func:`gathered_multiple` shades (a direction that meets no fibre is no row: nothing
+    is computed for it).
 
-    ``fragment`` (F, L): the fragment itself, as without the gather; ``receiver`` (F, 1, K): the
-    fragment lit from each direction omega_k (theta_i its inclination); ``sender`` (F, L, K): the
-    fibre met there, lit by each light and seen from the fragment (theta_r toward -omega_k), with
-    one part of the width (lit_across (..., 1)) and its strand's glint angle (F, 1, K);
-    ``solid_angle`` (F, 1, K): w_k where the
-    direction meets a fibre, 0 where it leaves the groom."""
+    ``pixel`` and ``weight`` (S,) are those of the fragment that gathers; ``receiver`` (S, 1):
+    that fragment lit from the ray's direction omega_k (theta_i its inclination, theta_r the
+    fragment's own); ``sender`` (S, L): the fibre met, lit by each light and seen from the
+    fragment (theta_r toward -omega_k, (S, 1) as its strand's glint angle), with one part of the
+    width (lit_across (S, L, 1)); ``solid_angle`` (S, 1): w_k."""
 
-    fragment: ShadingGeometry
+    pixel: jax.Array
+    weight: jax.Array
     receiver: ShadingGeometry
     sender: ShadingGeometry
     solid_angle: jax.Array
 
 
-def gathered_geometry(fragment: ShadingGeometry, tangent: np.ndarray, to_camera: np.ndarray, to_lights: np.ndarray,
-                      hits: GatherHits, rows: np.ndarray, directions: int) -> GatheredGeometry:
-    """The :class:`GatheredGeometry` of F fragments (unit ``tangent`` and ``to_camera`` (F, 3),
-    their ``fragment`` geometry) under L lights toward ``to_lights`` (L, 3), from their ``hits``
-    and each light's :func:`neighbour_rows` ``rows`` (L, GATHER_ROWS, S); numpy arrays."""
-    count, lights = len(tangent), len(to_lights)
-    f, k = hits.fragment, hits.slot
-
-    def slots(values, fill, per_light=False):
-        """(S, ...) or (L, S) values into (F, 1 or L, K) slots, ``fill`` where no fibre is met."""
-        values = np.asarray(values, np.float32)
-        out = np.full((count, lights if per_light else 1, directions), fill, np.float32)
-        if per_light:
-            out[f, :, k] = values.T
-        else:
-            out[f, 0, k] = values
-        return out
-
-    theta_i, theta_r, phi = (np.asarray(a) for a in angles(jnp.asarray(tangent[f]), jnp.asarray(hits.direction, jnp.float32),
-                                                          jnp.asarray(to_camera[f])))
-    own_random = np.broadcast_to(np.asarray(fragment.strand_random, np.float32)[..., None], (count, 1, directions))  # its glints
-    none = np.zeros((count, 1, directions), np.float32)  # what the fragment's single scattering does not use
-    camera = np.asarray(fragment.theta_r, np.float32)[..., None]  # (F, 1, 1): the fragment's own, for every direction
-    receiver = geometry(jnp.asarray(slots(theta_i, 0.0)), jnp.asarray(camera), jnp.asarray(slots(phi, 0.0)), hair_count=none,
-                        strand_random=jnp.asarray(own_random), hairs_behind=none, lit_across=(none + 1.0)[..., None],
-                        inclination_per_turn2=none)
+def gather_rows(fragment: ShadingGeometry, pixel: np.ndarray, weight: np.ndarray, tangent: np.ndarray, to_camera: np.ndarray,
+                to_lights: np.ndarray, hits: GatherHits, rows: np.ndarray) -> GatherRows:
+    """The :class:`GatherRows` of F fragments (their ``pixel``, sorted, and ``weight`` (F,), unit
+    ``tangent`` and ``to_camera`` (F, 3), their ``fragment`` geometry) under L lights toward
+    ``to_lights`` (L, 3), from their ``hits`` and each light's :func:`neighbour_rows` ``rows``
+    (L, GATHER_ROWS, S); numpy arrays."""
+    order = np.argsort(hits.fragment, kind="stable")  # the fragments are in pixel order: so are their rows
+    f, direction = hits.fragment[order], np.asarray(hits.direction[order], np.float32)
+    as_array = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    theta_i, _, phi = angles(jnp.asarray(tangent[f], jnp.float32), jnp.asarray(direction), jnp.asarray(to_camera[f], jnp.float32))
+    none = np.zeros((len(f), 1), np.float32)  # what the fragment's single scattering does not use
+    receiver = geometry(theta_i[:, None], as_array(np.asarray(fragment.theta_r)[f]), phi[:, None], hair_count=none,
+                        strand_random=as_array(np.asarray(fragment.strand_random)[f]), hairs_behind=none,
+                        lit_across=(none + 1.0)[..., None], inclination_per_turn2=none)
     toward = jnp.asarray(to_lights, jnp.float32)
-    sent = [np.asarray(a) for a in angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(hits.direction, jnp.float32)[:, None])]
-    theta_i, theta_r, phi = (a.T for a in sent)  # (L, S)
-    in_front, behind, lit, turn = (rows[:, j] for j in range(GATHER_ROWS))
-    sender = geometry(jnp.asarray(slots(theta_i, 0.0, True)), jnp.asarray(slots(theta_r[0], 0.0)),  # toward the fragment: one for all lights
-                      *(jnp.asarray(slots(a, 0.0, True)) for a in (phi, in_front)),
-                      strand_random=jnp.asarray(slots(strand_random(hits.strand), 0.5)),
-                      hairs_behind=jnp.asarray(slots(behind, 0.0, True)),
-                      lit_across=jnp.asarray(slots(lit, 0.0, True))[..., None],
-                      inclination_per_turn2=jnp.asarray(slots(turn, 0.0, True)))
+    theta_i, theta_r, phi = angles(jnp.asarray(hits.tangent[order])[:, None], toward[None], -jnp.asarray(direction)[:, None])  # (S, L)
+    in_front, behind, lit, turn = (as_array(rows[:, j, order].T) for j in range(GATHER_ROWS))
+    sender = geometry(theta_i, theta_r[:, :1], phi, in_front, strand_random=as_array(strand_random(hits.strand[order])[:, None]),
+                      hairs_behind=behind, lit_across=lit[..., None], inclination_per_turn2=turn)  # toward the fragment: one theta_r for all lights
     as_numpy = lambda g: jax.tree.map(np.asarray, g)  # noqa: E731
-    return GatheredGeometry(fragment, as_numpy(receiver), as_numpy(sender), slots(hits.solid_angle, 0.0))
+    return GatherRows(np.asarray(pixel)[f].astype(np.int32), np.asarray(weight)[f].astype(np.float32), as_numpy(receiver),
+                      as_numpy(sender), np.asarray(hits.solid_angle[order], np.float32)[:, None])
 
 
-def gathers(shader, params, geom) -> bool:
-    """Whether ``geom`` holds gather directions and ``shader`` has multiple scattering to gather
-    (a shader without any, the production one, keeps its radiance as it is)."""
-    if not isinstance(geom, GatheredGeometry):
+def gathers(shader, params, prepared) -> bool:
+    """Whether ``prepared`` gathers its multiple scattering and ``shader`` has any to gather (a
+    shader without, the production one, keeps its radiance as it is)."""
+    if prepared.gathered is None:
         return False
-    one = jax.tree.map(lambda a: a[:1], geom.fragment)
+    one = jax.tree.map(lambda a: a[:1], prepared.geometry)
     return jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one) is not None
 
 
-def gathered_multiple(shader, params, geom: GatheredGeometry, table=None):
-    """L_multiple (module docstring), channels first (3, F, L): the neighbours' radiance (their
-    single and multiple scattering, shader.radiance) scattered by the fragment toward the camera."""
-    receiver = shader.single_scattering(params, geom.receiver) * geom.receiver.cos_theta_i  # (3, F, 1, K)
-    arriving = shader.radiance(params, geom.sender, table)  # (3, F, L, K)
-    return jnp.sum(receiver * arriving * geom.solid_angle, axis=-1)
-
-
-def slots_per_fragment(geom) -> int:
-    """K for a :class:`GatheredGeometry`, 1 for a fragment's own: how many shadings a fragment costs."""
-    return int(geom.solid_angle.shape[-1]) if isinstance(geom, GatheredGeometry) else 1
+def gathered_multiple(shader, params, rows: GatherRows, table=None):
+    """Each row's term of L_multiple (module docstring), channels first (3, S, L): the neighbour's
+    radiance (its single and multiple scattering, shader.radiance) scattered by the fragment
+    toward the camera, w_k S_f(omega_k, omega_r) cos(theta_k) L_l(hit_k, -omega_k)."""
+    receiver = shader.single_scattering(params, rows.receiver) * rows.receiver.cos_theta_i  # (3, S, 1)
+    arriving = shader.radiance(params, rows.sender, table)  # (3, S, L)
+    return receiver * arriving * rows.solid_angle

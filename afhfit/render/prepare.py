@@ -39,7 +39,7 @@ from . import shadows as shadows_module
 from .cache import LIGHT_ROWS, Cache, cache_directory
 from .camera import direction_to_camera
 from .fragments import Fragments, visible_fragments
-from .gather import GATHER_ROWS, GatherHits, gather_hits, gathered_geometry, neighbour_rows
+from .gather import GATHER_ROWS, GatherHits, GatherRows, gather_hits, gather_rows, neighbour_rows
 from .geometry import shading_geometry
 from .shadow_rays import FibreScene, blockers_across_width, inclination_per_turn2, seen_surface, width_rays
 from .shadows import look_up_counts, shadow_grid
@@ -53,14 +53,15 @@ class PreparedScene(eqx.Module):
     count with zero-weight ones) and their geometry under each of L lights.
 
     ``pixel`` is sorted ascending (row * width + col); ``geometry`` holds (F, L) arrays (theta_r
-    and strand_random (F, 1)), or where the scene gathers its multiple scattering a
-    gather.GatheredGeometry (the same, and (F, L or 1, K) for its K directions); ``irradiance``
-    is (L, 3); ``alpha`` (H, W) is the hair coverage.
+    and strand_random (F, 1)); ``gathered`` is None, or where the scene gathers its multiple
+    scattering the fibres its fragments' gather rays meet (gather.GatherRows, padded and sharded
+    as the fragments are); ``irradiance`` is (L, 3); ``alpha`` (H, W) is the hair coverage.
     """
 
     pixel: jax.Array
     weight: jax.Array
     geometry: ShadingGeometry
+    gathered: GatherRows | None
     irradiance: jax.Array
     alpha: jax.Array
     light_names: tuple[str, ...] = eqx.field(static=True)
@@ -151,9 +152,12 @@ def prepare_scene(scene: Scene, groom: Groom | None = None, light_names=None) ->
     if settings.gather_directions:
         start = time.perf_counter()
         hits, rows = gather_samples(scene, loaded, frags, to_camera, geometry.theta_r[:, 0], lights, cache, key, light_keys, fibres)
-        geometry = gathered_geometry(geometry, frags.tangent, to_camera, to_lights, hits, rows, settings.gather_directions)
+        gathered = gather_rows(geometry, frags.pixel, frags.weight, frags.tangent, to_camera, to_lights, hits, rows)
         timings["gather_s"] = time.perf_counter() - start
-    return place_on_devices(frags, geometry, lights, scene, {**frags.stats, **timings})
+        timings.update(gather_directions=settings.gather_directions, gathered_fibres=len(gathered.pixel))
+    else:
+        gathered = None
+    return place_on_devices(frags, geometry, gathered, lights, scene, {**frags.stats, **timings})
 
 
 def gather_samples(scene: Scene, loaded: "GroomSource", frags: Fragments, to_camera: np.ndarray, theta_r: np.ndarray, lights,
@@ -229,36 +233,52 @@ def lights_of(prepared: PreparedScene, light_names) -> PreparedScene:
     the fragments are shared, so one preparation serves any split of its lights."""
     index = np.asarray([prepared.light_names.index(name) for name in light_names], np.int32)
     per_light = lambda leaf: leaf[:, index] if leaf.shape[1] > 1 else leaf  # (F, L) leaves; (F, 1) are shared
+    gathered = prepared.gathered
+    if gathered is not None:  # the fibres met are lit by each light; the fragments' own rows are shared
+        gathered = dataclasses.replace(gathered, sender=jax.tree.map(per_light, gathered.sender))
     return dataclasses.replace(
         prepared,
         geometry=jax.tree.map(per_light, prepared.geometry),
+        gathered=gathered,
         irradiance=prepared.irradiance[index],
         light_names=tuple(light_names),
     )
 
 
-def place_on_devices(frags: Fragments, geometry: ShadingGeometry, lights, scene: Scene, stats: dict) -> PreparedScene:
-    """Pad the fragment axis to a multiple of the local device count and shard it over them.
+def place_on_devices(frags: Fragments, geometry: ShadingGeometry, gathered: GatherRows | None, lights, scene: Scene,
+                     stats: dict) -> PreparedScene:
+    """Pad the fragment axis (and the gathered fibres') to a multiple of the local device count
+    and shard it over them.
 
-    Padding fragments have weight 0 and the last fragment's pixel (``pixel`` stays sorted).
+    Padding rows have weight 0 and the last row's pixel (``pixel`` stays sorted).
     """
     devices = jax.local_devices()
-    count = len(frags.weight)
-    padded = max(1, -(-count // len(devices))) * len(devices)
-    last_pixel = int(frags.pixel[-1]) if count else 0
 
-    def per_fragment(array, fill=0):
-        array = jnp.asarray(array)
-        widths = [(0, padded - count)] + [(0, 0)] * (array.ndim - 1)
-        array = jnp.pad(array, widths, constant_values=fill) if padded > count else array
-        if len(devices) > 1:
-            return jax.device_put(array, NamedSharding(Mesh(devices, (FRAGMENT_AXIS,)), PartitionSpec(FRAGMENT_AXIS)))
-        return array
+    def on_devices(pixel, weight, rows):
+        """(pixel, weight, rows) padded to a multiple of the device count and sharded."""
+        count = len(weight)
+        padded = max(1, -(-count // len(devices))) * len(devices)
 
+        def per_row(array, fill=0):
+            array = jnp.asarray(array)
+            widths = [(0, padded - count)] + [(0, 0)] * (array.ndim - 1)
+            array = jnp.pad(array, widths, constant_values=fill) if padded > count else array
+            if len(devices) > 1:
+                return jax.device_put(array, NamedSharding(Mesh(devices, (FRAGMENT_AXIS,)), PartitionSpec(FRAGMENT_AXIS)))
+            return array
+
+        return per_row(np.asarray(pixel, np.int32), int(pixel[-1]) if count else 0), per_row(np.asarray(weight, np.float32)), \
+            jax.tree.map(per_row, rows)
+
+    pixel, weight, geometry = on_devices(frags.pixel, frags.weight, geometry)
+    if gathered is not None:
+        rows_pixel, rows_weight, rows = on_devices(gathered.pixel, gathered.weight, (gathered.receiver, gathered.sender, gathered.solid_angle))
+        gathered = GatherRows(rows_pixel, rows_weight, *rows)
     return PreparedScene(
-        pixel=per_fragment(frags.pixel.astype(np.int32), last_pixel),
-        weight=per_fragment(frags.weight.astype(np.float32)),
-        geometry=jax.tree.map(per_fragment, geometry),
+        pixel=pixel,
+        weight=weight,
+        geometry=geometry,
+        gathered=gathered,
         irradiance=jnp.asarray(np.stack([light.irradiance for light in lights]), jnp.float32),
         alpha=jnp.asarray(frags.alpha, jnp.float32),
         light_names=tuple(light.name for light in lights),

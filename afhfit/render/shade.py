@@ -9,7 +9,8 @@ local devices the fragment axis is sharded (prepare_scene padded it with zero-we
 and the per-device partial images are summed. render_passes_linear sums, in the same pass over
 the fragments, each single-scattering lobe lit directly and the multiple scattering apart.
 Where the scene gathers its multiple scattering (``[render] gather_directions``, gather.py), a
-fragment's radiance is its directly lit single scattering plus what it gathers (:func:`radiance`).
+fragment's radiance is its directly lit single scattering plus what it gathers, summed over the
+fibres its gather rays meet, a row each (:func:`shaded_sum`).
 """
 
 from __future__ import annotations
@@ -20,43 +21,35 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
 
-from .gather import GatheredGeometry, gathered_multiple, gathers, slots_per_fragment
+from .gather import GatherRows, gathered_multiple, gathers
 from .prepare import FRAGMENT_AXIS, PreparedScene
 
 CHUNK_PAIRS = 1 << 14  # (fragment, light) pairs shaded together
 
 
 def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None,
-               table=None) -> jax.Array:
+               table=None, gathered: GatherRows | None = None) -> jax.Array:
     """sum_f weight_f E_l L_r(f, l) per pixel, channels first as the shaders give it: (3, n_pixels, L).
 
     The shader's per-evaluation table is computed once, outside the chunks (:func:`chunked_sum`),
     unless given. ``sharded_over``: the mesh axis the fragments are split over, inside shard_map
-    (each device's sum differs).
+    (each device's sum differs). Where ``gathered`` holds the fibres the fragments gather from
+    (gather.gathers), a fragment's radiance is its directly lit single scattering plus what its
+    rows gather, summed over the rows apart.
     """
     table = shader.multiple_scattering_table(params) if table is None else table
-    shade = lambda chunk_geometry: radiance(shader, params, chunk_geometry, table)  # noqa: E731
-    return chunked_sum(shade, 3, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+    if gathered is None:
+        shade = lambda chunk_geometry: shader.radiance(params, chunk_geometry, table)  # noqa: E731
+        return chunked_sum(shade, 3, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+    direct = chunked_sum(lambda g: shader.direct_single(params, g), 3, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+    return direct + gathered_sum(shader, params, gathered, irradiance, n_pixels, sharded_over, table)
 
 
-def fragment_geometry(geometry):
-    """The fragments' own ShadingGeometry, with or without gather directions."""
-    return geometry.fragment if isinstance(geometry, GatheredGeometry) else geometry
-
-
-def radiance(shader, params, geometry, table=None):
-    """shader.radiance at the fragments; where they gather (gather.py) and the shader has
-    multiple scattering, their directly lit single scattering plus the gathered multiple."""
-    if gathers(shader, params, geometry):
-        return shader.direct_single(params, geometry.fragment) + gathered_multiple(shader, params, geometry, table)
-    return shader.radiance(params, fragment_geometry(geometry), table)
-
-
-def multiple_radiance(shader, params, geometry, table=None):
-    """The part of :func:`radiance` beside the directly lit single scattering, or None."""
-    if gathers(shader, params, geometry):
-        return gathered_multiple(shader, params, geometry, table)
-    return shader.multiple_radiance(params, fragment_geometry(geometry), table)
+def gathered_sum(shader, params, gathered: GatherRows, irradiance, n_pixels: int, sharded_over=None, table=None) -> jax.Array:
+    """The multiple scattering the fragments gather (gather.gathered_multiple), summed per pixel
+    over the rows of ``gathered``: (3, n_pixels, L)."""
+    shade = lambda rows: gathered_multiple(shader, params, rows, table)  # noqa: E731
+    return chunked_sum(shade, 3, gathered.pixel, gathered.weight, gathered, irradiance, n_pixels, sharded_over)
 
 
 def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels: int, sharded_over=None) -> jax.Array:
@@ -70,7 +63,7 @@ def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels:
     chunk is shaded after the scan.
     """
     count, lights = pixel.shape[0], irradiance.shape[0]
-    size = max(min(CHUNK_PAIRS // (lights * slots_per_fragment(geometry)), count), 1)  # fragments per chunk
+    size = max(min(CHUNK_PAIRS // lights, count), 1)  # fragments per chunk
     emission = jnp.tile(irradiance.T, (rows // 3, 1))[:, None, :]  # (rows, 1, L): each image's RGB
 
     @functools.partial(jax.checkpoint, static_argnums=(2,))
@@ -83,6 +76,8 @@ def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels:
     image = jnp.zeros((rows, n_pixels, lights), jnp.float32)
     if sharded_over is not None:
         image = jax.lax.pcast(image, sharded_over, to="varying")
+    if count == 0:  # a chunk of the fit's Jacobian that holds only the other kind of rows
+        return image
     whole = count // size
     starts = jnp.arange(whole, dtype=jnp.int32) * size
     image = jax.lax.scan(lambda image, start: (add_chunk(image, start, size), None), image, starts)[0]
@@ -92,21 +87,22 @@ def chunked_sum(shade, rows: int, pixel, weight, geometry, irradiance, n_pixels:
 
 
 def summed_over_devices(partial_sum, params, prepared: PreparedScene) -> jax.Array:
-    """``partial_sum(params, pixel, weight, geometry, irradiance, sharded_over)`` of the prepared
-    fragments, over the local devices: shard_map splits the fragment axis (prepare_scene made it
-    a multiple of the device count) and the per-device sums are added."""
+    """``partial_sum(params, pixel, weight, geometry, gathered, irradiance, sharded_over)`` of the
+    prepared fragments (and the fibres they gather from, where they do), over the local devices:
+    shard_map splits the fragment axis and the gathered fibres' (prepare_scene made each a
+    multiple of the device count) and the per-device sums are added."""
     devices = jax.local_devices()
-    arrays = (prepared.pixel, prepared.weight, prepared.geometry, prepared.irradiance)
+    arrays = (prepared.pixel, prepared.weight, prepared.geometry, prepared.gathered, prepared.irradiance)
     if len(devices) == 1:
         return partial_sum(params, *arrays, None)
     mesh = Mesh(devices, (FRAGMENT_AXIS,))
     shard = PartitionSpec(FRAGMENT_AXIS)
 
-    def on_device(params, pixel, weight, geometry, irradiance):
-        return jax.lax.psum(partial_sum(params, pixel, weight, geometry, irradiance, FRAGMENT_AXIS), FRAGMENT_AXIS)
+    def on_device(params, pixel, weight, geometry, gathered, irradiance):
+        return jax.lax.psum(partial_sum(params, pixel, weight, geometry, gathered, irradiance, FRAGMENT_AXIS), FRAGMENT_AXIS)
 
     return jax.shard_map(
-        on_device, mesh=mesh, in_specs=(PartitionSpec(), shard, shard, shard, PartitionSpec()),
+        on_device, mesh=mesh, in_specs=(PartitionSpec(), shard, shard, shard, shard, PartitionSpec()),
         out_specs=PartitionSpec(),
     )(params, *arrays)
 
@@ -135,9 +131,12 @@ def render_linear(shader, params, prepared: PreparedScene, table=None) -> jax.Ar
     """
     n_pixels = prepared.width * prepared.height
 
-    def partial_sum(params_and_table, pixel, weight, geometry, irradiance, sharded_over):
+    gathered = gathers(shader, params, prepared)
+
+    def partial_sum(params_and_table, pixel, weight, geometry, rows, irradiance, sharded_over):
         params, table = params_and_table
-        return shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels, sharded_over, table)
+        return shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels, sharded_over, table,
+                          rows if gathered else None)
 
     images = as_images(summed_over_devices(partial_sum, (params, table), prepared), prepared)[0]
     return with_background(images, prepared).astype(jnp.float32)
@@ -149,8 +148,8 @@ def pass_layout(shader, params, prepared: PreparedScene) -> tuple[tuple[str, ...
     one fragment, never computed)."""
     one = jax.tree.map(lambda a: a[:1], prepared.geometry)
     lobes = []  # filled while tracing: a dict that comes back through eval_shape has its keys sorted
-    jax.eval_shape(lambda g: lobes.extend(shader.direct_lobes(params, fragment_geometry(g))), one)
-    multiple = jax.eval_shape(lambda g: multiple_radiance(shader, params, g), one)
+    jax.eval_shape(lambda g: lobes.extend(shader.direct_lobes(params, g)), one)
+    multiple = jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one)
     return tuple(lobes), multiple is not None
 
 
@@ -159,27 +158,33 @@ def render_passes_linear(shader, params, prepared: PreparedScene) -> dict[str, j
 
         <lobe>    each single-scattering lobe lit directly (shader.direct_lobes)
         direct    their sum: the single scattering lit directly by the light
-        multiple  the rest (shader.multiple_radiance; zero, not computed, where the shader has
-                  none), and the background where it is not black
+        multiple  the rest (shader.multiple_radiance, or what the fragments gather, summed over
+                  the gathered fibres apart; zero, not computed, where the shader has none),
+                  and the background where it is not black
 
     so that direct + multiple is :func:`render_linear`'s image.
     """
     n_pixels = prepared.width * prepared.height
     lobes, has_multiple = pass_layout(shader, params, prepared)
-    rows = 3 * (len(lobes) + has_multiple)
+    gathered = gathers(shader, params, prepared)
+    at_fragments = has_multiple and not gathered  # the multiple scattering shaded with the fragments' lobes
+    rows = 3 * (len(lobes) + at_fragments)
 
-    def partial_sum(params, pixel, weight, geometry, irradiance, sharded_over):
-        table = shader.multiple_scattering_table(params)
+    def partial_sum(params, pixel, weight, geometry, gathered_rows, irradiance, sharded_over):
+        table = shader.multiple_scattering_table(params) if has_multiple else None
 
         def shade(g):
-            direct = shader.direct_lobes(params, fragment_geometry(g))
+            direct = shader.direct_lobes(params, g)
             parts = [direct[name] for name in lobes]
-            return jnp.concatenate(parts + [multiple_radiance(shader, params, g, table)] * has_multiple, axis=0)
+            return jnp.concatenate(parts + [shader.multiple_radiance(params, g, table)] * at_fragments, axis=0)
 
-        return chunked_sum(shade, rows, pixel, weight, geometry, irradiance, n_pixels, sharded_over)
+        sums = [chunked_sum(shade, rows, pixel, weight, geometry, irradiance, n_pixels, sharded_over)] if rows else []
+        if gathered:
+            sums.append(gathered_sum(shader, params, gathered_rows, irradiance, n_pixels, sharded_over, table))
+        return jnp.concatenate(sums, axis=0)
 
     empty = jnp.zeros((len(prepared.light_names), prepared.height, prepared.width, 3), jnp.float32)
-    images = as_images(summed_over_devices(partial_sum, params, prepared), prepared) if rows else None
+    images = as_images(summed_over_devices(partial_sum, params, prepared), prepared) if lobes or has_multiple else None
     passes = {name: images[k] for k, name in enumerate(lobes)}
     direct = sum(passes.values(), empty)
     multiple = images[len(lobes)] if has_multiple else empty
