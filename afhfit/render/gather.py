@@ -28,9 +28,11 @@ brings that to 1-3%.
 Measured against Mitsuba on rung 1's sparse wig (benchmarks/bench_transport.py --rungs 1,
 research shader at the references' material, K = 16, 2026-12-24): whole image 0.894-1.061 of
 Mitsuba's, appearance error 0.020-0.049 (blond), 0.986-1.016 and 0.010-0.020 (brown), where Dual
-Scattering at the point gives 0.780-1.183 (0.025-0.098) and 0.956-1.076 (0.013-0.043). An
-exact second order alone (the neighbours' direct light; scratch, K = 64) is 0.83-1.12x Mitsuba's
-max_depth 3 less 2, per light. On the dense 100k wig (rung 3, --rungs 2,3 --gather 16): blond 0.939-1.114, appearance error
+Scattering at the point gives 0.780-1.183 (0.025-0.098) and 0.956-1.076 (0.013-0.043). The
+second order alone (the neighbours' direct light; scratch, 2026-12-24, K = 32) is 0.89-1.05x
+(blond) and 0.93-1.04x (brown) Mitsuba's max_depth 3 less 2 per light; the orders beyond, the
+neighbours' Dual Scattering, 0.66-1.23x and 0.80-1.32x Mitsuba's full depth less max_depth 3
+(15-33% of the blond wig's light, 2.5-5% of the brown's): what is left of the error. On the dense 100k wig (rung 3, --rungs 2,3 --gather 16): blond 0.939-1.114, appearance error
 0.017-0.038, every light within 0.04 (Dual Scattering at the point: 0.913-1.093, 0.022-0.071;
 low_right 0.071 -> 0.038), right and top_back 1.114 and 1.102 (1.093, 1.049); brown
 0.950-1.043, 0.008-0.016 (0.972-1.048, 0.009-0.029). (A first trial with 32 uniform directions
@@ -45,8 +47,12 @@ shader, blond, K = 16) render in 1.22-1.27 s against 1.74-2.18 s when every dire
 slot of its fragment, one jvp in 3.0 s against 4.8 s; the 100k wig in 29-40 s against 43-51 s
 (2026-12-24, alternating with the code before, same images to the digits printed); without the
 gather the 100k wig renders in 2 s and the sparse wig in 0.4 s (brown), and a fit costs as many
-times more. 60% of the sparse wig's fibres met are in shadow, and their single scattering is
-still computed (it is per light: a row per lit (fibre, light) pair is the next saving)."""
+times more. A fibre met in a light's shadow still has its single scattering computed (0 under
+that light: 60% of the (fibre, light) pairs on the sparse wig, 88% on the 100k wig). Shading
+the lit pairs alone, a row each, the rest of the light apart, was tried and not kept: the
+sparse wig's render took 2.4-2.6 s against 1.0-1.2 s, its jvp 5.3-5.6 s against 2.5-2.8 s, for
+a pair shares neither its fibre crossing, the costliest part of the research shader, with the
+other lights, nor the fragment's single scattering toward it with its other lit pairs."""
 
 from __future__ import annotations
 
