@@ -37,7 +37,7 @@ class FragmentChunks(eqx.Module):
     with the first pixel of its window.
 
     ``template`` is the prepared scene of one chunk (its window as a 1 x window image, no
-    background, and none of the other kind of rows); the scan puts each chunk's arrays into it.
+    background, and none of the other kind's rows); the scan puts each chunk's arrays into it.
     """
 
     offset: jnp.ndarray  # (C,) int32, first pixel of each chunk's window
@@ -57,21 +57,23 @@ class FragmentChunks(eqx.Module):
 
 
 def fragment_chunks(prepared, chunk: int = CHUNK) -> tuple[FragmentChunks, ...]:
-    """Cut ``prepared``'s fragments, and the fibres they gather from where they do, into chunks;
-    computed once per scene."""
+    """Cut ``prepared``'s fragments, and the fibres they gather from where they do, into chunks,
+    a :class:`FragmentChunks` for each kind; computed once per scene."""
     none = lambda rows: jax.tree_util.tree_map(lambda a: a[:0], rows)  # noqa: E731
-    fragments = rows_in_chunks(prepared.pixel, prepared.weight, prepared.geometry, prepared, chunk, gathered=False,
-                               other=None if prepared.gathered is None else none(prepared.gathered))
-    if prepared.gathered is None:
-        return (fragments,)
     rows = prepared.gathered
-    return fragments, rows_in_chunks(rows.pixel, rows.weight, rows, prepared, chunk, gathered=True, other=none(prepared.geometry))
+    kinds = [rows_in_chunks(prepared.pixel, prepared.weight, prepared.geometry, False,
+                            dataclasses.replace(prepared, gathered=None if rows is None else none(rows)), chunk)]
+    if rows is not None:
+        no_fragments = dataclasses.replace(prepared, pixel=prepared.pixel[:0], weight=prepared.weight[:0],
+                                           geometry=none(prepared.geometry))
+        kinds.append(rows_in_chunks(rows.pixel, rows.weight, rows, True, no_fragments, chunk))
+    return tuple(kinds)
 
 
-def rows_in_chunks(pixel, weight, geometry, prepared, chunk: int, gathered: bool, other) -> FragmentChunks:
-    """One kind of ``prepared``'s rows (sorted by pixel here) in chunks: the fragments
-    (``gathered`` False; ``other`` the gathered fibres' rows the template holds, none of them,
-    or None) or the gathered fibres (``other``: the template's fragments' geometry, empty)."""
+def rows_in_chunks(pixel, weight, geometry, gathered: bool, prepared, chunk: int) -> FragmentChunks:
+    """One kind of rows (sorted by pixel here) in chunks: the fragments, or (``gathered``) the
+    fibres they gather from. ``prepared`` holds the other kind's rows as the template needs
+    them: none of them, or None."""
     pixel = np.asarray(pixel)
     order = np.argsort(pixel, kind="stable")
     count = pixel.size
@@ -92,17 +94,12 @@ def rows_in_chunks(pixel, weight, geometry, prepared, chunk: int, gathered: bool
     window = int(np.max(last - first)) + 1
     offset = np.minimum(first, pixels - window).astype(np.int32)
     local = (sorted_pixel - offset[:, None]).astype(np.int32)
-    weight = per_chunk(weight, 0.0)
-    geometry = jax.tree_util.tree_map(lambda a: jnp.asarray(per_chunk(a)), geometry)
-    first_chunk = jax.tree_util.tree_map(lambda a: a[0], geometry)
-    if gathered:
-        rows = dataclasses.replace(first_chunk, pixel=jnp.asarray(local[0]), weight=jnp.asarray(weight[0]))
-        own = dict(pixel=jnp.zeros(0, jnp.int32), weight=jnp.zeros(0, jnp.float32), geometry=other, gathered=rows)
-    else:
-        own = dict(pixel=jnp.asarray(local[0]), weight=jnp.asarray(weight[0]), geometry=first_chunk, gathered=other)
-    template = dataclasses.replace(prepared, **own, alpha=jnp.zeros((1, window), jnp.float32), width=window, height=1,
-                                   background=(0.0, 0.0, 0.0))
-    return FragmentChunks(jnp.asarray(offset), jnp.asarray(local), jnp.asarray(weight), geometry, template, pixels, gathered)
+    window_scene = dataclasses.replace(prepared, alpha=jnp.zeros((1, window), jnp.float32), width=window, height=1,
+                                       background=(0.0, 0.0, 0.0))
+    kind = FragmentChunks(jnp.asarray(offset), jnp.asarray(local), jnp.asarray(per_chunk(weight, 0.0)),
+                          jax.tree_util.tree_map(lambda a: jnp.asarray(per_chunk(a)), geometry), window_scene, pixels, gathered)
+    first_chunk = jax.tree_util.tree_map(lambda a: a[0], (kind.pixel, kind.weight, kind.geometry))
+    return dataclasses.replace(kind, template=kind.scene(*first_chunk))
 
 
 def image_jacobian(shader, parametrisation, y, chunks: tuple[FragmentChunks, ...]) -> jnp.ndarray:
