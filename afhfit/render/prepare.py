@@ -272,8 +272,8 @@ def place_on_devices(frags: Fragments, geometry: ShadingGeometry, gathered: Gath
 
     pixel, weight, geometry = on_devices(frags.pixel, frags.weight, geometry)
     if gathered is not None:
-        rows_pixel, rows_weight, rows = on_devices(gathered.pixel, gathered.weight, (gathered.receiver, gathered.sender, gathered.solid_angle))
-        gathered = GatherRows(rows_pixel, rows_weight, *rows)
+        rows_pixel, rows_weight, rows = on_devices(gathered.pixel, gathered.weight, gathered)
+        gathered = dataclasses.replace(rows, pixel=rows_pixel, weight=rows_weight)  # the last row's pixel, weight 0
     return PreparedScene(
         pixel=pixel,
         weight=weight,
