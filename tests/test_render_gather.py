@@ -14,6 +14,7 @@ import pytest
 
 from afhfit.errors import InputError
 from afhfit.fit.jacobian import fragment_chunks, image_jacobian
+from afhfit.fit.residuals import BlockColumn
 from afhfit.groom.strands import Groom
 from afhfit.fit.params import parametrisation
 from afhfit.io.presets import default_preset
@@ -101,6 +102,21 @@ def test_a_light_of_a_gathered_scene_renders_alone_as_with_the_others(two_fibres
     both = render_linear(shader, params, two_fibres[24])
     side = render_linear(shader, params, lights_of(two_fibres[24], ["side"]))
     np.testing.assert_allclose(side[0], both[1], rtol=1e-5, atol=1e-7)
+
+
+def test_a_gathered_scene_on_a_block_column_renders_its_blocks_as_the_whole_image_shows_them(two_fibres):
+    """The fit renders a column of pixel blocks (fit/residuals.BlockColumn): the gathered fibres
+    go with their fragments, renumbered as they are."""
+    shader, params = blond_research()
+    prepared = two_fibres[24]
+    selection = np.zeros((24, 24), bool)
+    selection[8:16, 8:12] = selection[4:8, 12:16] = True  # blocks across the two fibres, out of raster order
+    column = BlockColumn.of(selection, 4)
+    whole = np.asarray(render_passes_linear(shader, params, prepared)["multiple"])
+    on_column = np.asarray(render_passes_linear(shader, params, column.scene(prepared))["multiple"])
+    expected = column.images(whole)
+    assert expected.max() > 0
+    np.testing.assert_allclose(on_column, expected, rtol=1e-5, atol=1e-7 * expected.max())
 
 
 def test_a_shader_without_multiple_scattering_renders_as_without_the_gather(two_fibres):
