@@ -136,15 +136,14 @@ def _cone_density(sin_theta, theta_r, lower, upper):
 
 @dataclass(frozen=True)
 class GatherHits:
-    """The S fibres met by the fragments' gather rays: ``fragment`` (S,) and ``slot`` (S,), which
-    ray of which fragment; ``direction`` (S, 3) the ray's unit direction; ``solid_angle`` (S,)
+    """The S fibres met by the fragments' gather rays, in the fragments' order: ``fragment`` (S,)
+    whose ray met it; ``direction`` (S, 3) the ray's unit direction; ``solid_angle`` (S,)
     what it stands for (gather_directions); ``segment`` (S,) the fibre met (its first point's
     index); ``axis`` (S, 3) its axis point nearest the ray; ``surface`` (S, 3) float32 the point
     of its surface facing the fragment, where its own shadow rays start; ``tangent`` (S, 3) its
     unit axis; ``strand`` (S,) its strand."""
 
     fragment: np.ndarray
-    slot: np.ndarray
     direction: np.ndarray
     solid_angle: np.ndarray
     segment: np.ndarray
@@ -153,7 +152,7 @@ class GatherHits:
     tangent: np.ndarray
     strand: np.ndarray
 
-    FIELDS = ("fragment", "slot", "direction", "solid_angle", "segment", "axis", "surface", "tangent", "strand")
+    FIELDS = ("fragment", "direction", "solid_angle", "segment", "axis", "surface", "tangent", "strand")
 
 
 def gather_hits(fibres: FibreScene, origin: np.ndarray, own_segment: np.ndarray, tangent: np.ndarray, theta_r: np.ndarray,
@@ -168,14 +167,16 @@ def gather_hits(fibres: FibreScene, origin: np.ndarray, own_segment: np.ndarray,
     def slot(k):  # Embree releases the GIL: the slots' rays are cast on every core
         segment = cast_past_own_fibres(fibres, origin, rays[:, k], own_segment)
         met = np.flatnonzero(segment >= 0)
-        return met, np.full(len(met), k), rays[met, k], solid_angle[met, k], segment[met]
+        return met, rays[met, k], solid_angle[met, k], segment[met]
 
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
         parts = list(pool.map(slot, range(directions)))
-    fragment, slot_of, direction, weight, segment = (np.concatenate(x) for x in zip(*parts))
+    fragment, direction, weight, segment = (np.concatenate(x) for x in zip(*parts))
+    order = np.argsort(fragment, kind="stable")
+    fragment, direction, weight, segment = (a[order] for a in (fragment, direction, weight, segment))
     axis, hit_tangent = nearest_on_axis_to_ray(groom, origin[fragment], direction, segment)
     surface = seen_surface(axis, hit_tangent, groom.diameters[segment], -direction)
-    return GatherHits(fragment, slot_of, direction, weight.astype(np.float32), segment, axis.astype(np.float32), surface,
+    return GatherHits(fragment, direction, weight.astype(np.float32), segment, axis.astype(np.float32), surface,
                       hit_tangent.astype(np.float32), fibres.strand_of_point[segment].astype(np.int32))
 
 
@@ -228,8 +229,7 @@ def gather_rows(fragment: ShadingGeometry, pixel: np.ndarray, weight: np.ndarray
     ``tangent`` and ``to_camera`` (F, 3), their ``fragment`` geometry) under L lights toward
     ``to_lights`` (L, 3), from their ``hits`` and each light's :func:`neighbour_rows` ``rows``
     (L, GATHER_ROWS, S); numpy arrays."""
-    order = np.argsort(hits.fragment, kind="stable")  # the fragments are in pixel order: so are their rows
-    f, direction = hits.fragment[order], np.asarray(hits.direction[order], np.float32)
+    f, direction = hits.fragment, np.asarray(hits.direction, np.float32)  # the fragments are in pixel order: so are their rows
     as_array = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
     theta_i, _, phi = angles(jnp.asarray(tangent[f], jnp.float32), jnp.asarray(direction), jnp.asarray(to_camera[f], jnp.float32))
     none = np.zeros((len(f), 1), np.float32)  # what the fragment's single scattering does not use
@@ -237,13 +237,13 @@ def gather_rows(fragment: ShadingGeometry, pixel: np.ndarray, weight: np.ndarray
                         strand_random=as_array(np.asarray(fragment.strand_random)[f]), hairs_behind=none,
                         lit_across=(none + 1.0)[..., None], inclination_per_turn2=none)
     toward = jnp.asarray(to_lights, jnp.float32)
-    theta_i, theta_r, phi = angles(jnp.asarray(hits.tangent[order])[:, None], toward[None], -jnp.asarray(direction)[:, None])  # (S, L)
-    in_front, behind, lit, turn = (as_array(rows[:, j, order].T) for j in range(GATHER_ROWS))
-    sender = geometry(theta_i, theta_r[:, :1], phi, in_front, strand_random=as_array(strand_random(hits.strand[order])[:, None]),
+    theta_i, theta_r, phi = angles(jnp.asarray(hits.tangent)[:, None], toward[None], -jnp.asarray(direction)[:, None])  # (S, L)
+    in_front, behind, lit, turn = (as_array(rows[:, j].T) for j in range(GATHER_ROWS))
+    sender = geometry(theta_i, theta_r[:, :1], phi, in_front, strand_random=as_array(strand_random(hits.strand)[:, None]),
                       hairs_behind=behind, lit_across=lit[..., None], inclination_per_turn2=turn)  # toward the fragment: one theta_r for all lights
     as_numpy = lambda g: jax.tree.map(np.asarray, g)  # noqa: E731
     return GatherRows(np.asarray(pixel)[f].astype(np.int32), np.asarray(weight)[f].astype(np.float32), as_numpy(receiver),
-                      as_numpy(sender), np.asarray(hits.solid_angle[order], np.float32)[:, None])
+                      as_numpy(sender), np.asarray(hits.solid_angle, np.float32)[:, None])
 
 
 def gathers(shader, params, prepared) -> bool:
