@@ -246,15 +246,6 @@ def gather_rows(fragment: ShadingGeometry, pixel: np.ndarray, weight: np.ndarray
                       as_numpy(sender), np.asarray(hits.solid_angle, np.float32)[:, None])
 
 
-def gathers(shader, params, prepared) -> bool:
-    """Whether ``prepared`` gathers its multiple scattering and ``shader`` has any to gather (a
-    shader without, the production one, keeps its radiance as it is)."""
-    if prepared.gathered is None:
-        return False
-    one = jax.tree.map(lambda a: a[:1], prepared.geometry)
-    return jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one) is not None
-
-
 def gathered_multiple(shader, params, rows: GatherRows, table=None):
     """Each row's term of L_multiple (module docstring), channels first (3, S, L): the neighbour's
     radiance (its single and multiple scattering, shader.radiance) scattered by the fragment

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
 
-from .gather import GatherRows, gathered_multiple, gathers
+from .gather import GatherRows, gathered_multiple
 from .prepare import FRAGMENT_AXIS, PreparedScene
 
 CHUNK_PAIRS = 1 << 14  # (fragment, light) pairs shaded together
@@ -34,7 +34,7 @@ def shaded_sum(shader, params, pixel, weight, geometry, irradiance, n_pixels: in
     The shader's per-evaluation table is computed once, outside the chunks (:func:`chunked_sum`),
     unless given. ``sharded_over``: the mesh axis the fragments are split over, inside shard_map
     (each device's sum differs). Where ``gathered`` holds the fibres the fragments gather from
-    (gather.gathers), a fragment's radiance is its directly lit single scattering plus what its
+    (:func:`gathers`), a fragment's radiance is its directly lit single scattering plus what its
     rows gather, summed over the rows apart.
     """
     table = shader.multiple_scattering_table(params) if table is None else table
@@ -142,15 +142,27 @@ def render_linear(shader, params, prepared: PreparedScene, table=None) -> jax.Ar
     return with_background(images, prepared).astype(jnp.float32)
 
 
+def has_multiple_scattering(shader, params, prepared: PreparedScene) -> bool:
+    """Whether ``shader`` has multiple scattering (its ``multiple_radiance`` is not None; traced
+    on one fragment, never computed)."""
+    one = jax.tree.map(lambda a: a[:1], prepared.geometry)
+    return jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one) is not None
+
+
+def gathers(shader, params, prepared: PreparedScene) -> bool:
+    """Whether ``prepared`` gathers its multiple scattering (gather.py) and ``shader`` has any to
+    gather (a shader without, the production one, keeps its radiance as it is)."""
+    return prepared.gathered is not None and has_multiple_scattering(shader, params, prepared)
+
+
 def pass_layout(shader, params, prepared: PreparedScene) -> tuple[tuple[str, ...], bool]:
     """(the single-scattering lobes of ``shader``, in its order; whether it has multiple
-    scattering), from the shapes of its ``direct_lobes`` and ``multiple_radiance`` (traced on
-    one fragment, never computed)."""
+    scattering), from the shapes of its ``direct_lobes`` (traced on one fragment, never
+    computed) and :func:`has_multiple_scattering`."""
     one = jax.tree.map(lambda a: a[:1], prepared.geometry)
     lobes = []  # filled while tracing: a dict that comes back through eval_shape has its keys sorted
     jax.eval_shape(lambda g: lobes.extend(shader.direct_lobes(params, g)), one)
-    multiple = jax.eval_shape(lambda g: shader.multiple_radiance(params, g), one)
-    return tuple(lobes), multiple is not None
+    return tuple(lobes), has_multiple_scattering(shader, params, prepared)
 
 
 def render_passes_linear(shader, params, prepared: PreparedScene) -> dict[str, jax.Array]:
@@ -166,7 +178,7 @@ def render_passes_linear(shader, params, prepared: PreparedScene) -> dict[str, j
     """
     n_pixels = prepared.width * prepared.height
     lobes, has_multiple = pass_layout(shader, params, prepared)
-    gathered = gathers(shader, params, prepared)
+    gathered = has_multiple and prepared.gathered is not None  # gathers(), without probing the shader again
     at_fragments = has_multiple and not gathered  # the multiple scattering shaded with the fragments' lobes
     rows = 3 * (len(lobes) + at_fragments)
 
